@@ -1,0 +1,67 @@
+"""Pinhole camera: projection, back-projection, intrinsics handling (docs/conventions.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fsi2p.errors import FsI2PError
+
+
+def validate_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
+    """Return K as a (3, 3) float64 array or raise FsI2PError (wrong shape, non-finite, singular, bad focal)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise FsI2PError(f"{name} must be 3x3, got shape {tuple(K.shape)}")
+    if not np.all(np.isfinite(K)):
+        raise FsI2PError(f"{name} contains NaN or inf")
+    if abs(np.linalg.det(K)) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise FsI2PError(f"{name} is singular or has non-positive focal lengths (fx={K[0, 0]:g}, fy={K[1, 1]:g})")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+        raise FsI2PError(f"{name} last row must be [0, 0, 1], got {K[2].tolist()}")
+    return K
+
+
+def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(3, 3) float64 K from its four parameters."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K for an image resized by (sx, sy), pixel-centre exact: c' = s (c + 0.5) - 0.5."""
+    K2 = np.array(K, dtype=np.float64, copy=True)
+    K2[0, 0] *= sx
+    K2[1, 1] *= sy
+    K2[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
+    K2[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
+    return K2
+
+
+def project(points_cam: np.ndarray, K: np.ndarray, eps: float = 1e-8) -> np.ndarray:
+    """(N, 3) camera-frame points -> (N, 2) float (u, v). z is clamped to eps (points behind give garbage)."""
+    z = np.maximum(points_cam[:, 2:3], eps)
+    uv1 = (points_cam / z) @ np.asarray(K, dtype=points_cam.dtype if points_cam.dtype.kind == "f" else float).T
+    return uv1[:, :2]
+
+
+def back_project(depth: np.ndarray, K: np.ndarray, depth_limit: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) depth in metres -> camera points (H, W, 3) and validity mask (H, W).
+
+    Invalid pixels (depth <= 0, non-finite, or > depth_limit) get (0, 0, 0) and mask False.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    h, w = depth.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    if depth_limit is not None:
+        valid &= depth <= depth_limit
+    z = np.where(valid, depth, 0.0).astype(np.float32)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=-1).astype(np.float32), valid
+
+
+def points_in_image(uv: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(N,) bool: pixel (u, v) rounds to a pixel inside an image of size (height, width)."""
+    u = np.round(uv[:, 0])
+    v = np.round(uv[:, 1])
+    return (u >= 0) & (u < width) & (v >= 0) & (v < height)

@@ -1,0 +1,118 @@
+# 2D3D-MATR reference numbers (docs: /work/shared/docs/2d3dmatr-reference.md; section numbers below).
+# Named configs start with `inherit: base` and change only what differs. Any key can be overridden on the CLI:
+#   fsi2p train --config base --data DIR --out RUN train.lr=3e-4 data.image_size=[240,320]
+name: base
+data:
+  format: auto              # dataset layout; the CLI's --format sets it
+  root: null                # the CLI's --data sets it
+  train_split: train
+  val_split: val           # null = no validation
+  test_split: test
+  image_size: null          # [H, W] to resize to; null = native (480x640)
+  grayscale: true           # sec. 1.3: Y = .2125R + .7154G + .0721B, zero-mean
+  train_max_points: 30000   # sec. 1.3: random subset during training
+  test_max_points: null     # 7-Scenes: all points; RGB-D V2: 30000
+  overlap_threshold: null   # 7-Scenes: 0.5; RGB-D V2: null
+  augment: true             # sec. 1.3: small rigid transform + jitter (train split only)
+  depth_scale: 1000.0       # raw depth units per metre (PNG in mm)
+  depth_limit: 6.0          # metres
+  voxel_size: 0.025         # sec. 2: stage 0 = raw cloud, stages 1-3 at 0.05, 0.1, 0.2 m
+  num_stages: 4
+  radius_factor: 2.5        # stage-0 radius 0.0625 m, doubled per stage
+  neighbor_limits: null     # null = calibrated on the train set at the start of training, then stored
+  gt_radius_2d: 8.0         # pixels
+  gt_radius_3d: 0.0375      # metres
+  num_workers: 8
+model:
+  backbone:                 # sec. 3.2-3.3
+    image_encoder: resnet
+    dinov2_checkpoint: null
+    image_in_channels: 1
+    image_base_channels: 128
+    image_out_channels: 128
+    point_in_channels: 1
+    point_init_channels: 64
+    point_out_channels: 128
+    kernel_size: 15
+    init_radius: 0.0625
+    init_sigma: 0.05
+  transformer:              # sec. 3.4
+    d_model: 256
+    heads: 4
+    ffn_dim: 512
+    blocks: [self, cross, self, cross, self, cross]
+    fourier_frequencies: 10
+  patches:                  # sec. 3.5
+    coarse_size: [24, 32]
+    num_levels: 3
+    stride: 2
+    point_limit: 128
+    min_node_size: 5
+  matching:                 # sec. 3.7-3.8 (7-Scenes; RGB-D V2 uses topk 5, threshold 0.85, fine_topk 2)
+    coarse_topk: 3
+    coarse_threshold: 0.75
+    num_correspondences: 96
+    fine_topk: 1
+    fine_threshold: 0.75
+  loss:                     # sec. 4
+    coarse_positive_margin: 0.1
+    coarse_negative_margin: 1.4
+    coarse_positive_optimal: 0.1
+    coarse_negative_optimal: 1.4
+    coarse_scale: 40.0
+    coarse_positive_overlap: 0.3
+    coarse_negative_overlap: 0.2
+    fine_positive_margin: 0.1
+    fine_negative_margin: 1.4
+    fine_positive_optimal: 0.1
+    fine_negative_optimal: 1.4
+    fine_scale: 24.0
+    fine_positive_radius_3d: 0.0375
+    fine_positive_radius_2d: 8.0
+    fine_negative_radius_3d: 0.1
+    fine_negative_radius_2d: 12.0
+    fine_max_samples: 256
+    coarse_weight: 1.0
+    fine_weight: 1.0
+    reference_overlap_bug: false   # true = negatives read min_overlap, as the reference code does
+  interaction:              # FS-I2P Focus-Sweep interaction; off = the 2D3D-MATR baseline
+    enabled: false
+    focus: true
+    sweep: true
+    hts: true
+    depth: 2
+    window_sizes: [8, 4, 2]
+    token_order: paper
+    layer_type: mamba
+  policy:                   # FS-I2P dynamic layer allocation (DLAS), actions {0..l_max}
+    enabled: false
+    l_max: 3
+    reward_weights: [1.0, 1.0]
+train:                      # sec. 6
+  epochs: 20
+  max_iterations: null      # optimizer steps; replaces epochs as the stopping rule when set
+  lr: 1.0e-4                # per process; not scaled with the DDP world size
+  weight_decay: 1.0e-6
+  lr_step: 1                # StepLR, epochs
+  lr_gamma: 0.95
+  grad_accumulation: 1
+  grad_clip_norm: null
+  seed: 7351
+  deterministic: true
+  log_every: 10
+  val_every: 1
+  max_val_pairs: null
+  checkpoint_every: null    # optimizer steps between checkpoints/last; epoch ends always save
+  keep_epoch_checkpoints: true
+  device: auto
+  find_unused_parameters: false
+eval:                       # sec. 5
+  pnp_backend: opencv
+  pnp_iterations: 50000
+  reprojection_error: 8.0
+  confidence: 0.99
+  repeats: 1
+  seed: 0
+  num_correspondences: null
+  inlier_radius: 0.05
+  rmse_threshold: 0.1

@@ -1,0 +1,1 @@
+"""Datasets, raw preparation, synthetic scenes, collate and neighbour search."""

@@ -1,0 +1,409 @@
+"""Checkpoints that never execute code on load: safetensors for tensors, JSON for everything else.
+
+A checkpoint is a folder::
+
+    model.safetensors     weights; metadata "fsi2p.config" = the full config JSON, so a checkpoint knows its model
+    state.safetensors     optimizer tensors (Adam moments, steps)
+    state.json            step, epoch, position in the epoch, optimizer param groups + scalars, scheduler, last
+                          validation, world size
+    rng-rank<R>.safetensors   RNG states of rank R (torch CPU, CUDA, numpy, python) for an exact resume
+
+Folders are written beside their target (``.tmp-*``) and renamed into place, so ``checkpoints/last`` is always a
+complete checkpoint; a crash between the two renames of a replacement leaves ``.old-last``, which
+:func:`resolve_checkpoint` falls back to. No pickle anywhere: loading is ``safetensors`` + ``json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from fsi2p import __version__
+from fsi2p.config import Config, config_from_json, config_to_dict, config_to_json
+from fsi2p.errors import FsI2PError
+
+MODEL_FILE = "model.safetensors"
+STATE_TENSORS_FILE = "state.safetensors"
+STATE_FILE = "state.json"
+RNG_FILE = "rng-rank{rank}.safetensors"
+WEIGHTS_FORMAT = "fsi2p-weights-1"
+STATE_FORMAT = "fsi2p-train-state-1"
+CONFIG_KEY = "fsi2p.config"
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Small file helpers
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    _fsync_file(tmp)
+    os.replace(tmp, path)
+
+
+def _cpu_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Detached, contiguous CPU copies; tensors that share storage are cloned (safetensors refuses aliasing)."""
+    out: dict[str, torch.Tensor] = {}
+    seen: set[tuple[int, int]] = set()
+    for k, v in tensors.items():
+        t = v.detach().to("cpu").contiguous()
+        key = (t.untyped_storage().data_ptr(), t.untyped_storage().nbytes())
+        if t.numel() and key in seen:
+            t = t.clone()
+        elif t.numel():
+            seen.add(key)
+        out[k] = t
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Weights (+ config) — also the format for released models
+
+
+def save_weights(path: str | os.PathLike, model: nn.Module | dict[str, torch.Tensor], cfg: Config,
+                 extra: dict[str, str] | None = None) -> Path:
+    """Write the model's state dict as safetensors with the config JSON in the metadata (atomic)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = model.state_dict() if isinstance(model, nn.Module) else model
+    metadata = {"format": WEIGHTS_FORMAT, "fsi2p.version": __version__, CONFIG_KEY: config_to_json(cfg)}
+    for k, v in (extra or {}).items():
+        metadata[str(k)] = str(v)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file(_cpu_tensors(state), str(tmp), metadata=metadata)
+    _fsync_file(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _weights_file(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        p = resolve_checkpoint(p) / MODEL_FILE
+    if not p.is_file():
+        raise FsI2PError(f"{p}: checkpoint weights not found")
+    return p
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, str]:
+    """The safetensors metadata of a weights file (or of a checkpoint folder's model.safetensors)."""
+    p = _weights_file(path)
+    try:
+        with safe_open(str(p), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise FsI2PError(f"{p}: not a safetensors file ({exc})") from None
+
+
+def read_config(path: str | os.PathLike) -> Config:
+    """The config stored in a checkpoint (file or folder) — the model it was trained as, neighbour limits included."""
+    meta = read_metadata(path)
+    if CONFIG_KEY not in meta:
+        raise FsI2PError(f"{_weights_file(path)}: no fsi2p config in the metadata (not an fsi2p checkpoint)")
+    try:
+        return config_from_json(meta[CONFIG_KEY])
+    except FsI2PError as exc:
+        raise FsI2PError(f"{_weights_file(path)}: stored config is not valid for this fsi2p version ({exc})") from None
+
+
+def load_weights(path: str | os.PathLike, device: str | torch.device = "cpu"
+                 ) -> tuple[dict[str, torch.Tensor], Config]:
+    """(state_dict, config) from a weights file or a checkpoint folder; no code runs while loading."""
+    p = _weights_file(path)
+    cfg = read_config(p)
+    try:
+        state = load_file(str(p), device=str(device))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise FsI2PError(f"{p}: cannot read weights ({exc})") from None
+    return state, cfg
+
+
+def load_model_state(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """``model.load_state_dict(state)`` with a one-line error naming missing/unexpected keys."""
+    missing, unexpected = _key_diff(model.state_dict().keys(), state.keys())
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)} (e.g. {', '.join(missing[:3])})")
+        if unexpected:
+            parts.append(f"unexpected {len(unexpected)} (e.g. {', '.join(unexpected[:3])})")
+        raise FsI2PError(f"{source}: weights do not fit this model: {'; '.join(parts)}")
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        raise FsI2PError(f"{source}: weights do not fit this model ({first[-1].strip() if first else exc})") from None
+
+
+def _key_diff(have: Any, got: Any) -> tuple[list[str], list[str]]:
+    have, got = set(have), set(got)
+    return sorted(have - got), sorted(got - have)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Optimizer / scheduler / RNG as tensors + JSON
+
+
+def _jsonable(value: Any, where: str) -> Any:
+    if isinstance(value, (bool, int, str)) or value is None:
+        return value
+    if isinstance(value, float):
+        if math.isfinite(value):
+            return value
+        return {"__float__": repr(value)}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, where) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v, where) for k, v in value.items()}
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return _jsonable(float(value), where)
+    raise FsI2PError(f"{where}: cannot store a {type(value).__name__} in a checkpoint")
+
+
+def _from_json(value: Any) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"__float__"}:
+            return float(value["__float__"])
+        return {k: _from_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_from_json(v) for v in value]
+    return value
+
+
+def optimizer_to_flat(state_dict: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Optimizer ``state_dict()`` -> (tensors "optimizer.<param id>.<name>", JSON part)."""
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, entry in state_dict["state"].items():
+        for name, value in entry.items():
+            if torch.is_tensor(value):
+                tensors[f"optimizer.{pid}.{name}"] = value
+            else:
+                scalars.setdefault(str(pid), {})[name] = _jsonable(value, f"optimizer state {name}")
+    groups = _jsonable(state_dict["param_groups"], "optimizer param_groups")
+    return tensors, {"param_groups": groups, "scalars": scalars}
+
+
+def optimizer_from_flat(tensors: dict[str, torch.Tensor], data: dict[str, Any],
+                        template: dict[str, Any]) -> dict[str, Any]:
+    """Inverse of :func:`optimizer_to_flat`; ``template`` (the live optimizer's state_dict) restores tuple types."""
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in tensors.items():
+        if not key.startswith("optimizer."):
+            continue
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = value
+    for pid, entry in data.get("scalars", {}).items():
+        state.setdefault(int(pid), {}).update(_from_json(entry))
+    groups = _from_json(data["param_groups"])
+    for group, live in zip(groups, template.get("param_groups", [])):
+        for k, v in live.items():  # JSON turned tuples (Adam's betas) into lists
+            if isinstance(v, tuple) and isinstance(group.get(k), list):
+                group[k] = tuple(group[k])
+    return {"state": state, "param_groups": groups}
+
+
+def capture_rng_state(device: torch.device | None = None) -> dict[str, torch.Tensor]:
+    """The global RNG states (torch CPU, CUDA of ``device``, numpy, python) as tensors."""
+    out = {"torch_cpu": torch.get_rng_state()}
+    if device is not None and device.type == "cuda":
+        out["torch_cuda"] = torch.cuda.get_rng_state(device)
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    assert kind == "MT19937"
+    out["numpy_keys"] = torch.from_numpy(np.asarray(keys, dtype=np.int64))
+    out["numpy_misc"] = torch.tensor([pos, has_gauss], dtype=torch.int64)
+    out["numpy_gauss"] = torch.tensor([cached], dtype=torch.float64)
+    version, internal, gauss_next = random.getstate()
+    out["python_state"] = torch.tensor([version, *internal], dtype=torch.int64)
+    out["python_gauss"] = torch.tensor([math.nan if gauss_next is None else gauss_next], dtype=torch.float64)
+    return out
+
+
+def restore_rng_state(state: dict[str, torch.Tensor], device: torch.device | None = None) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    torch.set_rng_state(state["torch_cpu"].to(torch.uint8))
+    if device is not None and device.type == "cuda" and "torch_cuda" in state:
+        torch.cuda.set_rng_state(state["torch_cuda"].to(torch.uint8), device)
+    keys = state["numpy_keys"].numpy().astype(np.uint32)
+    pos, has_gauss = (int(v) for v in state["numpy_misc"].tolist())
+    np.random.set_state(("MT19937", keys, pos, has_gauss, float(state["numpy_gauss"][0])))
+    values = [int(v) for v in state["python_state"].tolist()]
+    gauss = float(state["python_gauss"][0])
+    random.setstate((values[0], tuple(values[1:]), None if math.isnan(gauss) else gauss))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Checkpoint folders
+
+
+def write_rng_file(directory: str | os.PathLike, rank: int, device: torch.device | None = None) -> None:
+    """Each rank writes its own RNG states into the (temporary) checkpoint folder."""
+    path = Path(directory) / RNG_FILE.format(rank=rank)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file(capture_rng_state(device), str(tmp))
+    _fsync_file(tmp)
+    os.replace(tmp, path)
+
+
+def write_checkpoint_files(directory: str | os.PathLike, *, model: nn.Module, cfg: Config,
+                           optimizer: torch.optim.Optimizer | None, scheduler: Any | None,
+                           progress: dict[str, Any]) -> None:
+    """Write weights, optimizer/scheduler state and ``progress`` (JSON-able) into ``directory`` (state.json last)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    save_weights(directory / MODEL_FILE, model, cfg,
+                 extra={"fsi2p.step": str(progress.get("step", 0)), "fsi2p.epoch": str(progress.get("epoch", 0))})
+    tensors: dict[str, torch.Tensor] = {}
+    state: dict[str, Any] = {"format": STATE_FORMAT, "fsi2p_version": __version__,
+                             "progress": _jsonable(progress, "progress"), "config": config_to_dict(cfg)}
+    if optimizer is not None:
+        t, data = optimizer_to_flat(optimizer.state_dict())
+        tensors.update(t)
+        state["optimizer"] = data
+        state["optimizer_class"] = type(optimizer).__name__
+    if scheduler is not None:
+        state["scheduler"] = _jsonable(scheduler.state_dict(), "scheduler state")
+        state["scheduler_class"] = type(scheduler).__name__
+    tmp = directory / f".{STATE_TENSORS_FILE}.tmp"
+    save_file(_cpu_tensors(tensors), str(tmp), metadata={"format": STATE_FORMAT})
+    _fsync_file(tmp)
+    os.replace(tmp, directory / STATE_TENSORS_FILE)
+    _atomic_write_bytes(directory / STATE_FILE, json.dumps(state, indent=1).encode())
+    _fsync_dir(directory)
+
+
+def commit_directory(tmp: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """Rename the finished folder ``tmp`` onto ``target`` (replacing it) so that a complete one always exists."""
+    tmp, target = Path(tmp), Path(target)
+    old = target.with_name(f".old-{target.name}")
+    if old.exists():
+        shutil.rmtree(old)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(tmp, target)
+    _fsync_dir(target.parent)
+    shutil.rmtree(old, ignore_errors=True)
+    return target
+
+
+def copy_directory(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Copy a checkpoint folder (hard links when possible: checkpoints are never modified in place)."""
+    def link_or_copy(s: str, d: str) -> None:
+        try:
+            os.link(s, d)
+        except OSError:
+            shutil.copy2(s, d)
+
+    shutil.copytree(src, dst, copy_function=link_or_copy)
+
+
+def save_checkpoint(directory: str | os.PathLike, *, model: nn.Module, cfg: Config,
+                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any | None = None,
+                    progress: dict[str, Any] | None = None, device: torch.device | None = None) -> Path:
+    """Single-process convenience: write a complete checkpoint folder atomically at ``directory``."""
+    target = Path(directory)
+    tmp = target.with_name(f".tmp-{target.name}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    write_rng_file(tmp, 0, device)
+    write_checkpoint_files(tmp, model=model, cfg=cfg, optimizer=optimizer, scheduler=scheduler,
+                           progress=progress or {})
+    return commit_directory(tmp, target)
+
+
+def resolve_checkpoint(directory: str | os.PathLike) -> Path:
+    """The complete checkpoint folder at ``directory`` (or its ``.old-`` twin after a crash mid-replacement)."""
+    d = Path(directory)
+    if (d / STATE_FILE).is_file() or (d / MODEL_FILE).is_file():  # folders appear by rename: always complete
+        return d
+    old = d.with_name(f".old-{d.name}")
+    if (old / STATE_FILE).is_file():
+        return old
+    raise FsI2PError(f"{d}: no checkpoint here (expected {STATE_FILE} and {MODEL_FILE})")
+
+
+def find_last_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """``RUN/checkpoints/last`` when a complete one exists, else None."""
+    try:
+        return resolve_checkpoint(Path(run_dir) / "checkpoints" / "last")
+    except FsI2PError:
+        return None
+
+
+def read_state(directory: str | os.PathLike) -> dict[str, Any]:
+    """state.json of a checkpoint folder (progress, optimizer JSON part, scheduler, config dict)."""
+    d = resolve_checkpoint(directory)
+    try:
+        state = json.loads((d / STATE_FILE).read_text())
+    except (OSError, ValueError) as exc:
+        raise FsI2PError(f"{d / STATE_FILE}: unreadable training state ({exc})") from None
+    if state.get("format") != STATE_FORMAT:
+        raise FsI2PError(f"{d / STATE_FILE}: unknown state format {state.get('format')!r}")
+    state["progress"] = _from_json(state.get("progress", {}))
+    return state
+
+
+def load_checkpoint(directory: str | os.PathLike, model: nn.Module, *,
+                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any | None = None,
+                    rank: int = 0, restore_rng: bool = True, device: torch.device | None = None
+                    ) -> dict[str, Any]:
+    """Restore model (+ optimizer, scheduler, this rank's RNG) from a checkpoint folder; return its progress.
+
+    The returned dict has ``progress`` (step, epoch, batch_in_epoch, ...), ``config`` (a :class:`Config`) and
+    ``rng_restored`` (False when no RNG file matched this rank, e.g. after changing the world size).
+    """
+    d = resolve_checkpoint(directory)
+    state = read_state(d)
+    weights, cfg = load_weights(d / MODEL_FILE)
+    load_model_state(model, weights, str(d / MODEL_FILE))
+    if optimizer is not None:
+        if "optimizer" not in state:
+            raise FsI2PError(f"{d}: checkpoint has no optimizer state")
+        tensors = load_file(str(d / STATE_TENSORS_FILE), device="cpu")
+        try:
+            optimizer.load_state_dict(optimizer_from_flat(tensors, state["optimizer"], optimizer.state_dict()))
+        except (ValueError, KeyError) as exc:
+            raise FsI2PError(f"{d}: optimizer state does not fit ({exc})") from None
+    if scheduler is not None and "scheduler" in state:
+        scheduler.load_state_dict(_from_json(state["scheduler"]))
+    rng_restored = False
+    if restore_rng:
+        rng_path = d / RNG_FILE.format(rank=rank)
+        if rng_path.is_file():
+            restore_rng_state(load_file(str(rng_path)), device)
+            rng_restored = True
+    return {"progress": state["progress"], "config": cfg, "rng_restored": rng_restored,
+            "config_dict": state.get("config")}

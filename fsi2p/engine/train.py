@@ -1,0 +1,720 @@
+"""Trainer: Adam + StepLR, epochs or iterations, validation, gradient accumulation, DDP, exact resume.
+
+``fsi2p train --config CFG --data DIR --out RUN [key=value ...] [--resume] [--max-iterations N]``
+(or ``torchrun --nproc_per_node N -m fsi2p.train ...`` for DDP).
+
+Model interface (what the trainer assumes; ``fsi2p.models.model.build_model`` provides it)::
+
+    model = build_model(cfg.model)            # an nn.Module, built on CPU, moved to the device by the trainer
+    outputs = model(batch)                    # batch: fsi2p.records.Batch already on the model's device
+    losses = model.compute_loss(batch, outputs)
+    # -> dict[str, Tensor]: 0-dim tensors; "loss" (required) is what is minimised, every other key is logged.
+    #    The same keys on every call. compute_loss must not use parameters that forward did not use (DDP hooks
+    #    fire in forward); randomness must come from the global torch RNG (checkpointed for exact resume).
+    model.eval(); with torch.no_grad(): the same two calls give the validation losses.
+
+Data interface (:class:`DataSource`; tests swap it for an in-memory one)::
+
+    dataset = source.dataset(cfg, split)      # a torch Dataset (or None: no such split); split = cfg.data.*_split
+    collate_fn = source.collate(cfg, split)   # list of dataset items (batch size 1) -> Batch; built AFTER the
+                                              # neighbour limits are known
+    limits = source.calibrate(cfg, dataset)   # per-stage neighbour limits, used when cfg.data.neighbor_limits is None
+
+Determinism: every sample is a pure function of (seed, epoch, index): the trainer seeds python/numpy/torch-CPU
+RNGs per sample around ``dataset[index]`` (and restores the previous state), so augmentation does not depend on the
+number of workers, on DDP sharding or on where a run was resumed. The sampler order is a function of (seed, epoch).
+Model-side randomness uses the global RNGs, which checkpoints store per rank. Result: on CPU a resumed run (even
+mid-epoch) logs the same per-step losses, bit for bit, as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import random
+import re
+import shutil
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+
+from fsi2p.config import Config, apply_overrides, load_config, save_config
+from fsi2p.engine import checkpoint as ckpt
+from fsi2p.engine.distributed import (DistInfo, barrier, broadcast_ints, cleanup, init_distributed, no_sync,
+                                      reduce_sums, wrap_model)
+from fsi2p.engine.logging import MetricsLogger
+from fsi2p.errors import FsI2PError
+
+KILL_ENV = "FSI2P_TEST_KILL_AT_STEP"  # tests: SIGKILL this process right after step N's checkpoint point
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Seeding
+
+
+def derive_seed(*parts: int) -> int:
+    """A 32-bit seed from integers (numpy SeedSequence: well mixed, platform independent)."""
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1)[0])
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (CPU and every CUDA device)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def isolated_rng(seed: int) -> Iterator[None]:
+    """Run the block with python/numpy/torch-CPU RNGs seeded from ``seed``; restore the previous states after."""
+    py, npy, th = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.default_generator.manual_seed(seed)  # CPU only: CUDA RNG state is left alone
+    try:
+        yield
+    finally:
+        random.setstate(py)
+        np.random.set_state(npy)
+        torch.set_rng_state(th)
+
+
+def worker_init_fn(worker_id: int) -> None:
+    """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does)."""
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+class SeededDataset(Dataset):
+    """Wraps a dataset so item ``i`` of epoch ``e`` is computed under RNGs seeded by (seed, e, i)."""
+
+    def __init__(self, dataset: Dataset, seed: int) -> None:
+        self.dataset = dataset
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, index: int) -> Any:
+        with isolated_rng(derive_seed(self.seed, self.epoch, index)):
+            return self.dataset[index]
+
+
+class ResumableSampler(DistributedSampler):
+    """``DistributedSampler`` (order = f(seed, epoch), padded to equal shards) that can skip its first ``start`` items.
+
+    Also used for one process (num_replicas=1), so a single-GPU run and a DDP run draw the same permutation.
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int, seed: int, shuffle: bool = True) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=False)
+        self.start = 0
+
+    def __iter__(self) -> Iterator[int]:
+        indices = list(super().__iter__())
+        return iter(indices[self.start:])
+
+    def __len__(self) -> int:
+        return self.num_samples - self.start
+
+    @property
+    def full_length(self) -> int:
+        return self.num_samples
+
+
+class ShardSampler(torch.utils.data.Sampler):
+    """Validation: rank r takes items r, r + W, ... in order (no padding, so no sample counts twice)."""
+
+    def __init__(self, length: int, num_replicas: int, rank: int) -> None:
+        self.indices = list(range(rank, length, num_replicas))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Data and model factories
+
+
+@dataclass
+class DataSource:
+    """How the trainer gets data; see the module docstring. ``calibrate=None`` requires fixed neighbour limits."""
+
+    dataset: Callable[[Config, str], Dataset | None]
+    collate: Callable[[Config, str], Callable[[list], Any]]
+    calibrate: Callable[[Config, Dataset], list[int]] | None = None
+
+
+def _default_dataset(cfg: Config, split: str) -> Dataset | None:
+    """``fsi2p.data.dataset.PairDataset`` of ``split``; the train split is augmented and subsampled to
+    ``data.train_max_points``, the others use ``data.test_max_points`` (as the reference validates)."""
+    from fsi2p.data.dataset import PairDataset
+
+    d = cfg.data
+    if not d.root:
+        raise FsI2PError("no dataset given: pass --data DIR (or set data.root)")
+    is_train = split == d.train_split
+    return PairDataset(d.root, split, image_size=d.image_size,
+                       max_points=d.train_max_points if is_train else d.test_max_points,
+                       augment=d.augment and is_train, overlap_threshold=d.overlap_threshold,
+                       depth_scale=d.depth_scale, seed=cfg.train.seed, r2d=d.gt_radius_2d, r3d=d.gt_radius_3d,
+                       depth_limit=d.depth_limit)
+
+
+def _default_collate(cfg: Config, split: str) -> Callable[[list], Any]:
+    from fsi2p.data.collate import CollateConfig, Collator
+
+    d = cfg.data
+    return Collator(CollateConfig(grayscale=d.grayscale, num_stages=d.num_stages, voxel_size=d.voxel_size,
+                                  radius_factor=d.radius_factor,
+                                  neighbor_limits=None if d.neighbor_limits is None else list(d.neighbor_limits)))
+
+
+def _item_cloud(item: Any) -> np.ndarray:
+    cloud = getattr(item, "cloud", None)
+    if cloud is None and isinstance(item, dict):
+        cloud = item.get("cloud", item.get("points"))
+    if cloud is None:
+        raise FsI2PError(f"cannot calibrate neighbour limits: dataset items ({type(item).__name__}) have no cloud")
+    return np.asarray(cloud)
+
+
+def _default_calibrate(cfg: Config, dataset: Dataset) -> list[int]:
+    from fsi2p.data.collate import calibrate_neighbor_limits
+
+    d = cfg.data
+    n = len(dataset)  # type: ignore[arg-type]
+    order = np.random.default_rng(derive_seed(cfg.train.seed, 0xCA11)).permutation(n)
+    clouds = (_item_cloud(dataset[int(i)]) for i in order)  # SeededDataset: per-sample seeded augmentation
+    return calibrate_neighbor_limits(clouds, num_stages=d.num_stages, voxel_size=d.voxel_size,
+                                     radius_factor=d.radius_factor)
+
+
+def default_data_source() -> DataSource:
+    """``fsi2p.data.dataset`` + ``fsi2p.data.collate`` (imported lazily)."""
+    return DataSource(dataset=_default_dataset, collate=_default_collate, calibrate=_default_calibrate)
+
+
+def default_model_builder(model_cfg: Any) -> nn.Module:
+    try:
+        from fsi2p.models.model import build_model
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("fsi2p"):
+            raise FsI2PError(f"the model is not available in this build ({exc.name} is missing)") from None
+        raise
+    return build_model(model_cfg)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Trainer
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module  # unwrapped, on the training device
+    step: int
+    epoch: int  # completed epochs
+    run_dir: Path
+    last_val: dict[str, float] = field(default_factory=dict)
+
+
+def _to_device(batch: Any, device: torch.device) -> Any:
+    return batch.to(device) if hasattr(batch, "to") else batch
+
+
+def _scalar(value: Any, key: str) -> float:
+    if torch.is_tensor(value):
+        if value.numel() != 1:
+            raise FsI2PError(f"compute_loss returned {key!r} with shape {tuple(value.shape)}; expected a scalar")
+        return float(value.detach().item())
+    return float(value)
+
+
+def _kill_hook(step: int) -> None:
+    target = os.environ.get(KILL_ENV)
+    if target and int(target) == step:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+class _Progress:
+    """tqdm bar on rank 0 when stderr is a terminal; otherwise nothing."""
+
+    def __init__(self, enabled: bool, total: int, desc: str, initial: int = 0) -> None:
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, leave=False)
+
+    def update(self, loss: float | None = None) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            if loss is not None:
+                self.bar.set_postfix(loss=f"{loss:.4f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class Trainer:
+    """One training run in ``run_dir``. Use :func:`train` or ``fsi2p train``."""
+
+    def __init__(self, cfg: Config, run_dir: str | os.PathLike, *, resume: bool = False,
+                 data: DataSource | None = None, model_builder: Callable[[Any], nn.Module] | None = None,
+                 dist_info: DistInfo | None = None) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.resume = resume
+        self.data = data or default_data_source()
+        self.model_builder = model_builder or default_model_builder
+        self.dist = dist_info or init_distributed(cfg.train.device)
+        self.device = self.dist.device
+        self.log_info = self.dist.is_main
+
+    # ---- messages
+    def info(self, message: str) -> None:
+        if self.log_info:
+            from tqdm import tqdm
+
+            tqdm.write(f"[fsi2p train] {message}", file=sys.stderr)
+
+    # ---- set-up
+    def _check_run_dir(self) -> Path | None:
+        last = ckpt.find_last_checkpoint(self.run_dir)
+        if last is not None and not self.resume:
+            raise FsI2PError(f"{self.run_dir}: already holds a run (checkpoints/last); pass --resume to continue it "
+                             f"or choose another --out")
+        if self.resume and last is None:
+            self.info(f"{self.run_dir}: no checkpoint to resume from; starting a new run")
+        return last if self.resume else None
+
+    def _datasets(self) -> tuple[SeededDataset, SeededDataset | None]:
+        cfg = self.cfg
+        train_ds = self.data.dataset(cfg, cfg.data.train_split)
+        if train_ds is None or len(train_ds) == 0:  # type: ignore[arg-type]
+            raise FsI2PError(f"the {cfg.data.train_split!r} split is empty")
+        val_ds = self.data.dataset(cfg, cfg.data.val_split) if cfg.data.val_split else None
+        if val_ds is not None and cfg.train.max_val_pairs is not None:
+            val_ds = Subset(val_ds, range(min(len(val_ds), cfg.train.max_val_pairs)))  # type: ignore[arg-type]
+        if val_ds is not None and len(val_ds) == 0:  # type: ignore[arg-type]
+            val_ds = None
+        return (SeededDataset(train_ds, cfg.train.seed),
+                None if val_ds is None else SeededDataset(val_ds, derive_seed(cfg.train.seed, 1)))
+
+    def _calibrate(self, train_ds: SeededDataset) -> None:
+        d = self.cfg.data
+        if d.neighbor_limits is not None:
+            return
+        if self.data.calibrate is None:
+            raise FsI2PError("data.neighbor_limits is not set and this data source cannot calibrate them")
+        limits = None
+        if self.dist.is_main:
+            t0 = time.perf_counter()
+            with isolated_rng(derive_seed(self.cfg.train.seed, 0xCA11)):
+                limits = [int(k) for k in self.data.calibrate(self.cfg, train_ds)]
+            if len(limits) != d.num_stages:
+                raise FsI2PError(f"neighbour calibration returned {limits}, expected {d.num_stages} limits")
+            self.info(f"calibrated neighbour limits {limits} in {time.perf_counter() - t0:.1f} s "
+                      f"(stored in the config)")
+        d.neighbor_limits = broadcast_ints(limits, d.num_stages, self.dist)
+
+    def _loader(self, dataset: SeededDataset, sampler: torch.utils.data.Sampler, collate: Callable,
+                seed: int) -> DataLoader:
+        g = torch.Generator()
+        g.manual_seed(seed)
+        workers = self.cfg.data.num_workers
+        return DataLoader(dataset, batch_size=1, sampler=sampler, collate_fn=collate, num_workers=workers,
+                          worker_init_fn=worker_init_fn, generator=g, persistent_workers=False,
+                          prefetch_factor=2 if workers > 0 else None)
+
+    # ---- checkpoints
+    def _save(self, names: list[str], progress: dict[str, Any]) -> None:
+        """Write one checkpoint and publish it under each of ``names`` (e.g. ["last", "epoch-3"])."""
+        root = self.run_dir / "checkpoints"
+        tmp = root / f".tmp-step{progress['step']}"
+        barrier(self.dist)
+        if self.dist.is_main:
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir(parents=True)
+        barrier(self.dist)
+        ckpt.write_rng_file(tmp, self.dist.rank, self.device)
+        barrier(self.dist)
+        if self.dist.is_main:
+            ckpt.write_checkpoint_files(tmp, model=self.core, cfg=self.cfg, optimizer=self.optimizer,
+                                        scheduler=self.scheduler, progress=progress)
+            for name in names[1:]:
+                extra = root / f".tmp-{name}"
+                if extra.exists():
+                    shutil.rmtree(extra)
+                ckpt.copy_directory(tmp, extra)
+                ckpt.commit_directory(extra, root / name)
+            ckpt.commit_directory(tmp, root / names[0])
+        barrier(self.dist)
+
+    def _progress(self, step: int, epoch: int, batch_in_epoch: int) -> dict[str, Any]:
+        return {"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+                "world_size": self.dist.world_size, "last_val": self.last_val, "time": time.time()}
+
+    # ---- validation
+    def validate(self, loader: DataLoader | None) -> dict[str, float]:
+        if loader is None:
+            return {}
+        core = self.core
+        was_training = core.training
+        core.eval()
+        sums: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        with torch.no_grad(), torch.random.fork_rng(devices=cuda), isolated_rng(derive_seed(self.cfg.train.seed, 2)):
+            for batch in loader:
+                batch = _to_device(batch, self.device)
+                losses = core.compute_loss(batch, core(batch))
+                for k, v in losses.items():
+                    x = _scalar(v, k)
+                    if math.isfinite(x):
+                        sums[k] = sums.get(k, 0.0) + x
+                        counts[k] = counts.get(k, 0) + 1
+        core.train(was_training)
+        return reduce_sums(sums, counts, self.dist)
+
+    # ---- the loop
+    def fit(self) -> TrainResult:
+        cfg, tc = self.cfg, self.cfg.train
+        last = self._check_run_dir()
+        if last is not None:
+            # the run's own config (neighbour limits included) wins; the caller's cfg only changes train.* keys
+            self.cfg, ignored = _merge_resumed_config(ckpt.read_config(last), cfg)
+            cfg, tc = self.cfg, self.cfg.train
+            if ignored:
+                self.info(f"resume keeps the run's own values of {', '.join(ignored)} (only "
+                          f"{', '.join(RESUME_MAY_CHANGE)} may change)")
+        if self.device.type == "cuda":
+            torch.backends.cudnn.deterministic = tc.deterministic
+            torch.backends.cudnn.benchmark = not tc.deterministic
+        seed_everything(tc.seed)
+        train_ds, val_ds = self._datasets()
+        self._calibrate(train_ds)
+
+        seed_everything(tc.seed)  # model init does not depend on what calibration consumed
+        model = self.model_builder(cfg.model).to(self.device)
+        if not hasattr(model, "compute_loss"):
+            raise FsI2PError(f"{type(model).__name__} has no compute_loss(batch, outputs)")
+        self.core = model
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=tc.lr_step, gamma=tc.lr_gamma)
+        self.last_val: dict[str, float] = {}
+        step, epoch, start_batch = 0, 0, 0
+        if last is not None:
+            state = ckpt.load_checkpoint(last, model, optimizer=self.optimizer, scheduler=self.scheduler,
+                                         rank=self.dist.rank, device=self.device)
+            prog = state["progress"]
+            step, epoch, start_batch = int(prog["step"]), int(prog["epoch"]), int(prog["batch_in_epoch"])
+            self.last_val = dict(prog.get("last_val") or {})
+            if not state["rng_restored"]:
+                self.info(f"no RNG state for rank {self.dist.rank} in {last}: resumed run is not bit-exact")
+                seed_everything(derive_seed(tc.seed, step, self.dist.rank))
+            if int(prog.get("world_size", 1)) != self.dist.world_size:
+                self.info(f"world size changed {prog.get('world_size')} -> {self.dist.world_size}: the position in "
+                          f"the epoch is approximate")
+            self.info(f"resumed from {last} at step {step} (epoch {epoch + 1}, batch {start_batch})")
+        else:
+            seed_everything(derive_seed(tc.seed, self.dist.rank))  # training RNG stream of this rank
+        ddp = wrap_model(model, self.dist, tc.find_unused_parameters)
+
+        if self.dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(cfg, self.run_dir / "config.yaml")
+            for stale in (self.run_dir / "checkpoints").glob(".tmp-*"):  # from a save that was killed
+                shutil.rmtree(stale, ignore_errors=True)
+        logger = MetricsLogger(self.run_dir, enabled=self.dist.is_main,
+                               keep_until_step=step if last is not None else None)
+        # collate after calibration: it needs the limits
+        train_collate = self.data.collate(cfg, cfg.data.train_split)
+        sampler = ResumableSampler(train_ds, self.dist.world_size, self.dist.rank, seed=tc.seed, shuffle=True)
+        val_loader = None
+        if val_ds is not None:
+            val_loader = self._loader(val_ds, ShardSampler(len(val_ds), self.dist.world_size, self.dist.rank),
+                                      self.data.collate(cfg, cfg.data.val_split), derive_seed(tc.seed, 3))
+        max_steps = tc.max_iterations
+        num_epochs = tc.epochs if max_steps is None else None
+        accum = tc.grad_accumulation
+        self.info(f"{len(train_ds)} train / {0 if val_ds is None else len(val_ds)} val pairs, "
+                  f"{self.dist.world_size} process(es) on {self.device}, effective batch "
+                  f"{self.dist.world_size * accum}, stop at "
+                  + (f"{max_steps} steps" if max_steps is not None else f"{num_epochs} epochs"))
+
+        window: dict[str, list[float]] = {}
+        window_start = time.perf_counter()
+        window_steps = 0
+        done = (max_steps is not None and step >= max_steps) or (num_epochs is not None and epoch >= num_epochs)
+        model.train()
+        while not done:
+            sampler.set_epoch(epoch)
+            sampler.start = start_batch
+            train_ds.set_epoch(epoch)
+            n_total = sampler.full_length
+            loader = self._loader(train_ds, sampler, train_collate, derive_seed(tc.seed, epoch, 4))
+            bar = _Progress(self.dist.is_main, n_total, f"epoch {epoch + 1}", initial=start_batch)
+            group_sums: dict[str, float] = {}
+            j = start_batch
+            epoch_finished = True
+            for batch in loader:
+                group_start = (j // accum) * accum
+                group_size = min(accum, n_total - group_start)
+                last_in_group = j + 1 == group_start + group_size
+                batch = _to_device(batch, self.device)
+                with no_sync(ddp, skip=not last_in_group):
+                    outputs = ddp(batch)
+                    losses = model.compute_loss(batch, outputs)
+                    if "loss" not in losses:
+                        raise FsI2PError("compute_loss must return a dict with a 'loss' entry")
+                    loss = losses["loss"]
+                    if not torch.isfinite(loss.detach()).all():
+                        raise FsI2PError(f"non-finite loss at step {step + 1} (epoch {epoch + 1}, batch {j}); "
+                                         f"values: { {k: _scalar(v, k) for k, v in losses.items()} }")
+                    (loss / group_size).backward()
+                for k, v in losses.items():
+                    group_sums[k] = group_sums.get(k, 0.0) + _scalar(v, k) / group_size
+                j += 1
+                bar.update(_scalar(loss, "loss"))
+                if not last_in_group:
+                    continue
+                if tc.grad_clip_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
+                self.optimizer.step()
+                self.optimizer.zero_grad(set_to_none=True)
+                step += 1
+                window_steps += 1
+                for k, v in group_sums.items():
+                    window.setdefault(k, []).append(v)
+                group_sums = {}
+                if step % tc.log_every == 0:
+                    self._log_window(logger, window, step, epoch, window_start, window_steps)
+                    window, window_start, window_steps = {}, time.perf_counter(), 0
+                done = max_steps is not None and step >= max_steps
+                if j == n_total:
+                    break  # epoch end: handled below
+                if done:
+                    epoch_finished = False
+                    break
+                if tc.checkpoint_every is not None and step % tc.checkpoint_every == 0:
+                    self._save(["last"], self._progress(step, epoch, j))
+                _kill_hook(step)
+            bar.close()
+            start_batch = 0
+            if window_steps and (done or not epoch_finished):
+                self._log_window(logger, window, step, epoch, window_start, window_steps)
+                window, window_start, window_steps = {}, time.perf_counter(), 0
+            if not epoch_finished:  # stopped mid-epoch at max_iterations
+                self.last_val = self._validate_and_log(val_loader, logger, step, epoch)
+                self._save(["last"], self._progress(step, epoch, j))
+                logger.plot()
+                _kill_hook(step)
+                break
+            epoch += 1
+            if epoch % tc.val_every == 0 or done or (num_epochs is not None and epoch >= num_epochs):
+                self.last_val = self._validate_and_log(val_loader, logger, step, epoch - 1)
+            self.scheduler.step()  # StepLR counts epochs
+            names = ["last"] + ([f"epoch-{epoch}"] if tc.keep_epoch_checkpoints else [])
+            self._save(names, self._progress(step, epoch, 0))
+            logger.plot()
+            _kill_hook(step)
+            if num_epochs is not None and epoch >= num_epochs:
+                done = True
+        if window_steps:
+            self._log_window(logger, window, step, max(epoch - 1, 0), window_start, window_steps)
+        logger.plot()
+        logger.close()
+        self.info(f"finished at step {step}; checkpoints in {self.run_dir / 'checkpoints'}")
+        return TrainResult(model=model, step=step, epoch=epoch, run_dir=self.run_dir, last_val=self.last_val)
+
+    def _log_window(self, logger: MetricsLogger, window: dict[str, list[float]], step: int, epoch: int,
+                    start: float, steps: int) -> None:
+        sums = {k: float(sum(v)) for k, v in window.items()}
+        counts = {k: len(v) for k, v in window.items()}
+        means = reduce_sums(sums, counts, self.dist)
+        lr = float(self.optimizer.param_groups[0]["lr"])
+        logger.log("train", step, epoch + 1, means, lr=lr, sec_per_iter=(time.perf_counter() - start) / max(steps, 1))
+
+    def _validate_and_log(self, loader: DataLoader | None, logger: MetricsLogger, step: int,
+                          epoch: int) -> dict[str, float]:
+        if loader is None:
+            return {}
+        t0 = time.perf_counter()
+        values = self.validate(loader)
+        logger.log("val", step, epoch + 1, values, lr=float(self.optimizer.param_groups[0]["lr"]))
+        shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
+        self.info(f"validation after epoch {epoch + 1} / step {step}: {shown} ({time.perf_counter() - t0:.1f} s)")
+        return values
+
+
+RESUME_MAY_CHANGE = ("train.epochs", "train.max_iterations", "train.log_every", "train.val_every",
+                     "train.checkpoint_every", "train.max_val_pairs", "train.keep_epoch_checkpoints", "train.device",
+                     "data.num_workers", "data.root")
+
+
+def _merge_resumed_config(saved: Config, given: Config) -> tuple[Config, list[str]]:
+    """Resume: the saved config, with only the keys in RESUME_MAY_CHANGE taken from ``given``.
+
+    Returns (config, keys of ``given`` that differ from the saved run and were ignored).
+    """
+    import copy
+
+    from fsi2p.config import config_to_dict
+
+    out = copy.deepcopy(saved)
+    for key in RESUME_MAY_CHANGE:
+        section, name = key.split(".")
+        value = getattr(getattr(given, section), name)
+        if key == "data.root" and not value:
+            continue
+        setattr(getattr(out, section), name, value)
+
+    def flat(d: dict, prefix: str = "") -> dict[str, Any]:
+        items: dict[str, Any] = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                items.update(flat(v, f"{prefix}{k}."))
+            else:
+                items[prefix + k] = v
+        return items
+
+    a, b = flat(config_to_dict(out)), flat(config_to_dict(given))
+    ignored = [k for k in a if k != "name" and a[k] != b.get(k)
+               and not (k == "data.neighbor_limits" and b.get(k) is None)]
+    return out, ignored
+
+
+def train(cfg: Config, run_dir: str | os.PathLike, *, resume: bool = False, data: DataSource | None = None,
+          model_builder: Callable[[Any], nn.Module] | None = None) -> TrainResult:
+    """Train ``cfg`` into ``run_dir`` (single process, or one rank under torchrun). See the module docstring."""
+    info = init_distributed(cfg.train.device)
+    try:
+        return Trainer(cfg, run_dir, resume=resume, data=data, model_builder=model_builder, dist_info=info).fit()
+    finally:
+        cleanup(info)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None,
+                        help="config name (fsi2p/configs/<name>.yaml) or YAML path (default: base; on --resume: "
+                             "the run's own config)")
+    parser.add_argument("--data", default=None, help="prepared dataset folder (sets data.root)")
+    parser.add_argument("--format", default=None, help="dataset layout (sets data.format)")
+    parser.add_argument("--out", required=True, help="run folder: config.yaml, metrics.csv, curves.png, checkpoints/")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from OUT/checkpoints/last exactly where it stopped (starts fresh if none)")
+    parser.add_argument("--max-iterations", type=int, default=None,
+                        help="stop after N optimizer steps in total (sets train.max_iterations)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="config overrides, e.g. train.lr=3e-4 data.image_size=[240,320] (anywhere on the line)")
+    _accept_overrides_anywhere(parser)
+
+
+_OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+)+=")
+
+
+def _accept_overrides_anywhere(parser: argparse.ArgumentParser) -> None:
+    """Let ``key.sub=value`` tokens sit between options (argparse alone takes one contiguous run of positionals).
+
+    The parser's ``parse_known_args`` (which the top-level CLI's sub-command dispatch calls) first pulls out every
+    token that looks like an override and is not the value of an option, then parses the rest.
+    """
+    original = parser.parse_known_args
+
+    def parse_known_args(args: list[str] | None = None, namespace: argparse.Namespace | None = None):
+        args = list(sys.argv[1:] if args is None else args)
+        takes_value = {s for a in parser._actions if a.option_strings and a.nargs != 0 for s in a.option_strings}
+        overrides: list[str] = []
+        rest: list[str] = []
+        i = 0
+        while i < len(args):
+            token = args[i]
+            if token == "--":
+                rest.extend(args[i:])
+                break
+            if token in takes_value and i + 1 < len(args):
+                rest.extend(args[i:i + 2])
+                i += 2
+                continue
+            (overrides if _OVERRIDE.match(token) else rest).append(token)
+            i += 1
+        ns, extras = original(rest, namespace)
+        ns.overrides = list(getattr(ns, "overrides", None) or []) + overrides
+        return ns, extras
+
+    parser.parse_known_args = parse_known_args  # type: ignore[method-assign]
+
+
+def build_config(args: argparse.Namespace) -> Config:
+    """Config from --config (or the run's saved config on --resume) + overrides + --data/--format/--max-iterations."""
+    out = Path(args.out)
+    cfg: Config | None = None
+    if args.resume:
+        last = ckpt.find_last_checkpoint(out)
+        if last is not None:
+            cfg = ckpt.read_config(last)
+            if args.config:
+                sys.stderr.write(f"[fsi2p train] --resume: using the config stored in {last}; --config ignored\n")
+    if cfg is None:
+        cfg = load_config(args.config or "base")
+    extra = list(args.overrides)
+    if args.data is not None:
+        extra.append(f"data.root={args.data}")
+    if args.format is not None:
+        extra.append(f"data.format={args.format}")
+    if args.max_iterations is not None:
+        if args.max_iterations < 1:
+            raise FsI2PError(f"--max-iterations must be >= 1, got {args.max_iterations}")
+        extra.append(f"train.max_iterations={args.max_iterations}")
+    return apply_overrides(cfg, extra)
+
+
+def run(args: argparse.Namespace, *, data: DataSource | None = None,
+        model_builder: Callable[[Any], nn.Module] | None = None) -> int:
+    cfg = build_config(args)
+    train(cfg, args.out, resume=args.resume, data=data, model_builder=model_builder)
+    return 0
+
+
+def main(argv: list[str] | None = None, *, data: DataSource | None = None,
+         model_builder: Callable[[Any], nn.Module] | None = None) -> int:
+    """``fsi2p train`` with injectable data/model (tests run their stand-ins through the real CLI code)."""
+    from fsi2p.cli import _Parser
+
+    parser = _Parser(prog="fsi2p train")
+    add_arguments(parser)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return run(args, data=data, model_builder=model_builder)
+    except FsI2PError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2

@@ -1,0 +1,1 @@
+"""Backbones, transformer, SSM, Focus/Sweep, policy, matching, losses and the assembled model."""

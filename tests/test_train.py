@@ -1,0 +1,431 @@
+"""Trainer: exact resume after SIGKILL (mid-epoch, across an epoch boundary), DDP (2 gloo ranks) = accumulation,
+gradient accumulation = one step on the averaged gradient, safetensors checkpoints that carry their config.
+
+Runs a tiny stand-in model (the interface of fsi2p.models.model) on an in-memory dataset of ``Batch``es.
+This file is also the subprocess entry point: ``python tests/test_train.py train ...`` (the real ``fsi2p train`` CLI
+code with the stand-ins injected) and ``torchrun ... tests/test_train.py ddp OUT`` for the DDP test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from torch import nn
+
+from fsi2p.config import Config, apply_overrides
+from fsi2p.engine import checkpoint as ckpt
+from fsi2p.engine.logging import read_metrics
+from fsi2p.engine.train import (KILL_ENV, DataSource, ResumableSampler, SeededDataset, main, seed_everything,
+                                train)
+from fsi2p.errors import FsI2PError
+from fsi2p.records import Batch
+
+HERE = Path(__file__).resolve()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Stand-ins
+
+
+class TinyModel(nn.Module):
+    """Consumes a Batch like the real model: image (1, 1, H, W), points[0] (N, 3), transform (4, 4).
+
+    ``random_loss`` draws from the global torch RNG inside compute_loss (as the fine loss samples correspondences),
+    so exact resume also tests that RNG states are checkpointed.
+    """
+
+    def __init__(self, model_cfg, random_loss: bool = True) -> None:
+        super().__init__()
+        width = model_cfg.transformer.d_model  # the builder receives cfg.model
+        self.conv = nn.Conv2d(1, width, 3, padding=1)
+        self.point = nn.Linear(3, width)
+        self.head = nn.Linear(width, width)
+        self.unused = nn.Linear(2, 2)  # a branch without gradient (needs find_unused_parameters under DDP)
+        self.register_buffer("kernel", torch.randn(3))  # buffers travel in checkpoints too
+        self.random_loss = random_loss
+
+    def forward(self, batch: Batch) -> dict[str, torch.Tensor]:
+        img = self.head(torch.relu(self.conv(batch.image)).mean(dim=(2, 3))[0])  # (C,)
+        pts = self.point(batch.points[0] + self.kernel).mean(dim=0)  # (C,)
+        return {"img": img, "pts": pts}
+
+    def compute_loss(self, batch: Batch, outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        coarse = ((outputs["img"] - outputs["pts"]) ** 2).mean()
+        target = batch.transform[:3, 3]
+        if self.random_loss:
+            idx = torch.randperm(outputs["img"].numel())[:3]
+            fine = ((outputs["img"][idx] - target) ** 2).mean()
+        else:
+            fine = ((outputs["img"][:3] - target) ** 2).mean()
+        return {"loss": coarse + fine, "coarse_loss": coarse, "fine_loss": fine}
+
+
+def tiny_model(model_cfg) -> nn.Module:
+    return TinyModel(model_cfg, random_loss=True)
+
+
+def tiny_model_deterministic(model_cfg) -> nn.Module:
+    return TinyModel(model_cfg, random_loss=False)
+
+
+class ToyBatches(torch.utils.data.Dataset):
+    """``n`` fixed pairs; augmentation noise from the GLOBAL numpy RNG (the trainer seeds it per sample)."""
+
+    def __init__(self, n: int, augment: bool) -> None:
+        self.n, self.augment, self.epoch = n, augment, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> Batch:
+        rs = np.random.RandomState(1000 + i)
+        image = torch.from_numpy(rs.rand(1, 1, 6, 8).astype(np.float32))
+        points = rs.randn(12, 3).astype(np.float32)
+        T = np.eye(4, dtype=np.float32)
+        T[:3, 3] = rs.randn(3)
+        if self.augment:
+            points = points + np.random.randn(12, 3).astype(np.float32) * 0.05
+            T[:3, 3] += np.random.rand(3).astype(np.float32) * 0.1
+        return Batch(image=image, K=torch.eye(3), points=[torch.from_numpy(points)], neighbors=[], subsampling=[],
+                     upsampling=[], feats=torch.ones(12, 1), depth=None, transform=torch.from_numpy(T),
+                     meta={"index": i, "epoch": self.epoch})
+
+
+def first_item(items: list) -> Batch:
+    assert len(items) == 1
+    return items[0]
+
+
+def toy_dataset(cfg: Config, split: str):
+    if split == cfg.data.train_split:
+        return ToyBatches(int(os.environ.get("TOY_TRAIN_PAIRS", "4")), augment=cfg.data.augment)
+    return ToyBatches(2, augment=False)
+
+
+def toy_collate(cfg: Config, split: str):
+    assert cfg.data.neighbor_limits is not None  # collate is built after calibration
+    return first_item
+
+
+def toy_calibrate(cfg: Config, dataset) -> list[int]:
+    return [11, 12, 13, 14]
+
+
+def toy_source() -> DataSource:
+    return DataSource(dataset=toy_dataset, collate=toy_collate, calibrate=toy_calibrate)
+
+
+def base_overrides(**extra: object) -> list[str]:
+    values = {"train.lr": 1e-2, "train.log_every": 1, "train.device": "cpu", "data.num_workers": 0,
+              "model.transformer.d_model": 4, "model.transformer.heads": 1, "train.seed": 123}
+    values.update(extra)
+    return [f"{k}={v}" for k, v in values.items()]
+
+
+def toy_config(**extra: object) -> Config:
+    return apply_overrides(Config(), base_overrides(**extra))
+
+
+def train_rows(run: Path, split: str = "train") -> list[dict]:
+    return [r for r in read_metrics(run / "metrics.csv") if r["split"] == split]
+
+
+def run_cli(args: list[str], env_extra: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONHASHSEED="0", OMP_NUM_THREADS="1", **(env_extra or {}))
+    return subprocess.run([sys.executable, str(HERE), "train", *args], env=env, capture_output=True, text=True,
+                          timeout=120)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Tests
+
+
+def test_resume_after_sigkill_is_exact(tmp_path):
+    """6 steps uninterrupted == 3 steps, SIGKILL, --resume to 6 (mid-epoch kill; an epoch ends at step 4)."""
+    common = base_overrides(**{"train.checkpoint_every": 3})
+    ref = tmp_path / "ref"
+    cfg = apply_overrides(Config(), common + ["train.max_iterations=6"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the subprocesses (OMP_NUM_THREADS=1)
+    try:
+        train(cfg, ref, data=toy_source(), model_builder=tiny_model)
+    finally:
+        torch.set_num_threads(threads)
+
+    run = tmp_path / "run"
+    # the resumed run loads with 1 DataLoader worker, the others in-process: samples do not depend on workers
+    # (not the killed one: its orphaned worker would hold the pipes open for the worker watchdog's 5 s)
+    killed = run_cli(["--out", str(run), "--max-iterations", "6", *common], {KILL_ENV: "3"})
+    assert killed.returncode == -9, killed.stderr
+    state = ckpt.read_state(run / "checkpoints" / "last")
+    assert state["progress"]["step"] == 3 and state["progress"]["epoch"] == 0
+    assert state["progress"]["batch_in_epoch"] == 3
+    assert [r["step"] for r in train_rows(run)] == [1, 2, 3]
+
+    resumed = run_cli(["--out", str(run), "--resume", "--max-iterations", "6", *common, "data.num_workers=1"])
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resumed from" in resumed.stderr
+
+    a, b = train_rows(ref), train_rows(run)
+    assert [r["step"] for r in a] == [1, 2, 3, 4, 5, 6]
+    for ra, rb in zip(a, b, strict=True):
+        for key in ("step", "epoch", "lr", "loss", "coarse_loss", "fine_loss"):
+            assert ra[key] == rb[key], (key, ra, rb)  # bit-exact on CPU
+    assert a[3]["lr"] == 1e-2 and a[4]["lr"] == pytest.approx(1e-2 * 0.95)  # StepLR stepped at the epoch end
+    val = [(r["step"], r["lr"], r["loss"]) for r in train_rows(ref, "val")]
+    assert val == [(r["step"], r["lr"], r["loss"]) for r in train_rows(run, "val")]
+    assert [v[:2] for v in val] == [(4, 1e-2), (6, pytest.approx(1e-2 * 0.95))]  # lr the epoch trained with
+    wa = load_file(str(ref / "checkpoints" / "last" / "model.safetensors"))
+    wb = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert (run / "curves.png").stat().st_size > 1000 and (run / "config.yaml").is_file()
+    assert (run / "checkpoints" / "epoch-1").is_dir()
+
+
+def test_resume_with_accumulation_in_process(tmp_path):
+    """Accumulation 2 over 5 pairs (groups 2, 2, 1): stop at step 2 mid-epoch, resume to 5 == straight to 5."""
+    extra = {"train.grad_accumulation": 2}
+    os.environ["TOY_TRAIN_PAIRS"] = "5"
+    try:
+        ref = tmp_path / "ref"
+        train(toy_config(**extra, **{"train.max_iterations": 5}), ref, data=toy_source(), model_builder=tiny_model)
+        run = tmp_path / "run"
+        train(toy_config(**extra, **{"train.max_iterations": 2}), run, data=toy_source(), model_builder=tiny_model)
+        assert ckpt.read_state(run / "checkpoints" / "last")["progress"]["batch_in_epoch"] == 4
+        res = train(toy_config(**extra, **{"train.max_iterations": 5}), run, resume=True, data=toy_source(),
+                    model_builder=tiny_model)
+    finally:
+        del os.environ["TOY_TRAIN_PAIRS"]
+    assert res.step == 5 and res.epoch == 1  # 3 steps per epoch
+    a, b = train_rows(ref), train_rows(run)
+    assert [r["step"] for r in b] == [1, 2, 3, 4, 5]
+    assert [(r["loss"], r["lr"]) for r in a] == [(r["loss"], r["lr"]) for r in b]
+
+
+def test_gradient_accumulation_equals_one_step_on_the_mean_gradient(tmp_path):
+    cfg = toy_config(**{"train.grad_accumulation": 2, "train.max_iterations": 1})
+    res = train(cfg, tmp_path / "run", data=toy_source(), model_builder=tiny_model_deterministic)
+
+    # by hand: same init, the two samples the sampler gives first, mean loss, one Adam step
+    seed_everything(cfg.train.seed)
+    model = tiny_model_deterministic(cfg.model)
+    ds = SeededDataset(toy_dataset(cfg, "train"), cfg.train.seed)
+    ds.set_epoch(0)
+    sampler = ResumableSampler(ds, 1, 0, seed=cfg.train.seed)
+    sampler.set_epoch(0)
+    order = list(sampler)[:2]
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    losses = [model.compute_loss(ds[i], model(ds[i]))["loss"] for i in order]
+    (sum(losses) / 2).backward()
+    opt.step()
+    got, want = res.model.state_dict(), model.state_dict()
+    for k in want:
+        torch.testing.assert_close(got[k], want[k], rtol=0, atol=1e-7)
+    # and it is not what a single sample would give
+    seed_everything(cfg.train.seed)
+    single = tiny_model_deterministic(cfg.model)
+    opt = torch.optim.Adam(single.parameters(), lr=cfg.train.lr)
+    single.compute_loss(ds[order[0]], single(ds[order[0]]))["loss"].backward()
+    opt.step()
+    assert not torch.allclose(single.head.weight, res.model.head.weight, atol=1e-4)
+
+
+def test_checkpoint_is_safetensors_and_carries_its_config(tmp_path):
+    cfg = toy_config(**{"train.max_iterations": 2, "train.checkpoint_every": 1})
+    res = train(cfg, tmp_path / "run", data=toy_source(), model_builder=tiny_model)
+    last = tmp_path / "run" / "checkpoints" / "last"
+    names = sorted(p.name for p in last.iterdir())
+    assert names == ["model.safetensors", "rng-rank0.safetensors", "state.json", "state.safetensors"]
+    for p in last.iterdir():  # nothing pickled: JSON or safetensors (8-byte header length, then a JSON header)
+        raw = p.read_bytes()
+        if p.suffix == ".json":
+            json.loads(raw)
+        else:
+            n = int.from_bytes(raw[:8], "little")
+            json.loads(raw[8:8 + n])
+    stored = ckpt.read_config(last)
+    assert stored.data.neighbor_limits == [11, 12, 13, 14]  # calibrated once, stored for eval/inference
+    assert stored == apply_overrides(cfg, ["data.neighbor_limits=[11,12,13,14]", "name=base"])
+    state, cfg2 = ckpt.load_weights(last)
+    assert cfg2 == stored and "kernel" in state
+    fresh = tiny_model(cfg2.model)
+    ckpt.load_model_state(fresh, state)
+    assert all(torch.equal(fresh.state_dict()[k], v) for k, v in res.model.state_dict().items())
+    # the config saved at the start of the run already holds the limits
+    from fsi2p.config import load_config
+
+    assert load_config(tmp_path / "run" / "config.yaml") == stored
+    # weights that do not fit give a one-line error naming the keys
+    with pytest.raises(FsI2PError, match="missing"):
+        ckpt.load_model_state(nn.Linear(2, 2), state)
+    # a crash between the two renames of a replacement leaves .old-last, which is used
+    os.replace(last, last.with_name(".old-last"))
+    assert ckpt.resolve_checkpoint(last) == last.with_name(".old-last")
+    assert ckpt.find_last_checkpoint(tmp_path / "run") == last.with_name(".old-last")
+
+
+def test_rng_and_optimizer_round_trip(tmp_path):
+    model = nn.Linear(3, 2)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.StepLR(opt, 1, 0.5)
+    model(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    sched.step()
+    ckpt.save_checkpoint(tmp_path / "c", model=model, cfg=Config(), optimizer=opt, scheduler=sched,
+                         progress={"step": 1, "epoch": 1, "batch_in_epoch": 0})
+    expect = (torch.rand(3), np.random.rand(3), __import__("random").random())
+    # scramble, restore, draw again
+    torch.manual_seed(0)
+    np.random.seed(0)
+    model2 = nn.Linear(3, 2)
+    opt2 = torch.optim.Adam(model2.parameters(), lr=1e-3)
+    sched2 = torch.optim.lr_scheduler.StepLR(opt2, 1, 0.5)
+    out = ckpt.load_checkpoint(tmp_path / "c", model2, optimizer=opt2, scheduler=sched2)
+    assert out["rng_restored"] and out["progress"]["step"] == 1
+    got = (torch.rand(3), np.random.rand(3), __import__("random").random())
+    assert torch.equal(expect[0], got[0]) and np.array_equal(expect[1], got[1]) and expect[2] == got[2]
+    assert opt2.param_groups[0]["lr"] == 5e-4 and opt2.param_groups[0]["betas"] == (0.9, 0.999)
+    for k, v in opt.state_dict()["state"][0].items():
+        assert torch.equal(v, opt2.state_dict()["state"][0][k])
+    assert sched2.state_dict() == sched.state_dict()
+
+
+def test_tensorboard_scalars_when_available(tmp_path, monkeypatch):
+    """tensorboard is an optional extra (not installed in CI): check the wiring with a stand-in SummaryWriter."""
+    import types
+
+    calls: list[tuple[str, float, int]] = []
+
+    class Writer:
+        def __init__(self, log_dir: str, purge_step=None) -> None:
+            calls.append(("init", 0.0, 0 if purge_step is None else purge_step))
+
+        def add_scalar(self, tag: str, value: float, step: int) -> None:
+            calls.append((tag, value, step))
+
+        def flush(self) -> None:
+            pass
+
+        def close(self) -> None:
+            calls.append(("close", 0.0, 0))
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=Writer))
+    train(toy_config(**{"train.max_iterations": 2}), tmp_path / "run", data=toy_source(), model_builder=tiny_model)
+    tags = {c[0] for c in calls}
+    assert {"init", "train/loss", "train/coarse_loss", "train/lr", "val/loss", "close"} <= tags
+    rows = train_rows(tmp_path / "run")
+    assert [(c[1], c[2]) for c in calls if c[0] == "train/loss"] == [(r["loss"], r["step"]) for r in rows]
+
+
+def test_cli_refuses_to_overwrite_a_run_and_reports_bad_keys(tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["--out", str(run), "--max-iterations", "1", *base_overrides()]
+    assert main(args, data=toy_source(), model_builder=tiny_model) == 0
+    assert main(args, data=toy_source(), model_builder=tiny_model) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "x"), "train.lrr=1"], data=toy_source(), model_builder=tiny_model) == 2
+    assert "'train.lr'" in capsys.readouterr().err
+    # --resume with a larger budget continues; model keys from the command line cannot change a resumed run
+    assert main(["--out", str(run), "--resume", "--max-iterations", "2", *base_overrides()],
+                data=toy_source(), model_builder=tiny_model) == 0
+    assert [r["step"] for r in train_rows(run)] == [1, 2]
+
+
+def test_cli_takes_overrides_between_options():
+    from fsi2p.cli import build_parser
+
+    args = build_parser("train").parse_args(["train", "--out", "r", "train.lr=1", "--max-iterations", "2",
+                                             "data.image_size=[1,2]", "--resume", "--data", "d=x"])
+    assert args.overrides == ["train.lr=1", "data.image_size=[1,2]"]
+    assert (args.out, args.max_iterations, args.resume, args.data) == ("r", 2, True, "d=x")
+
+
+def test_device_resolution():
+    from fsi2p.engine.distributed import resolve_device
+
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(FsI2PError, match="train.device"):
+        resolve_device("tpu-ish")
+    if not torch.cuda.is_available():
+        with pytest.raises(FsI2PError, match="CUDA is not available"):
+            resolve_device("cuda")
+
+
+def test_default_data_source_on_a_prepared_synthetic_dataset(tmp_path):
+    """End to end with the real PairDataset + Collator + neighbour calibration (stand-in model only)."""
+    from fsi2p.cli import main as cli
+
+    raw, prepared, run = tmp_path / "raw", tmp_path / "prepared", tmp_path / "run"
+    assert cli(["synth", "--out", str(raw), "--scenes", "1", "--frames", "10", "--sequences", "1",
+                "--height", "48", "--width", "64"]) == 0
+    assert cli(["prepare", "--format", "7scenes", "--raw", str(raw), "--out", str(prepared),
+                "--frames-per-fragment", "5", "--min-overlap", "0.1"]) == 0
+    args = ["--data", str(prepared), "--out", str(run), "--max-iterations", "3", *base_overrides(),
+            "data.val_split=null", "data.train_max_points=2000"]
+    assert main(args, model_builder=tiny_model) == 0
+    cfg = ckpt.read_config(run / "checkpoints" / "last")
+    limits = cfg.data.neighbor_limits
+    assert limits is not None and len(limits) == 4 and min(limits) >= 1
+    assert cfg.data.root == str(prepared)
+    rows = train_rows(run)
+    assert [r["step"] for r in rows] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in rows)
+
+
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="torch.distributed not built")
+def test_ddp_two_ranks_match_each_other_and_accumulation(tmp_path):
+    """torchrun, 2 gloo ranks x 2 steps: both ranks end with identical weights, equal to 1 process x accumulation 2."""
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONHASHSEED="0")
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(HERE), "ddp", str(out)], env=env, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    w0 = load_file(str(out / "weights-rank0.safetensors"))
+    w1 = load_file(str(out / "weights-rank1.safetensors"))
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-1", "last"]  # rank 0 only
+    assert (out / "checkpoints" / "last" / "rng-rank1.safetensors").is_file()
+    assert [r["step"] for r in train_rows(out)] == [1, 2]
+
+    single = train(toy_config(**ddp_overrides(), **{"train.grad_accumulation": 2}), tmp_path / "single",
+                   data=toy_source(), model_builder=tiny_model_deterministic)
+    for k, v in single.model.state_dict().items():
+        torch.testing.assert_close(w0[k], v, rtol=0, atol=1e-6)
+    assert [r["loss"] for r in train_rows(out)] == pytest.approx([r["loss"] for r in train_rows(tmp_path / "single")],
+                                                                 rel=1e-6)
+
+
+def ddp_overrides() -> dict[str, object]:
+    return {"train.max_iterations": 2, "train.find_unused_parameters": True, "train.lr": 1e-3}
+
+
+def _ddp_worker(out: str) -> int:
+    cfg = toy_config(**ddp_overrides())
+    res = train(cfg, out, data=toy_source(), model_builder=tiny_model_deterministic)
+    from safetensors.torch import save_file
+
+    rank = int(os.environ["RANK"])
+    save_file({k: v.contiguous() for k, v in res.model.state_dict().items()},
+              str(Path(out) / f"weights-rank{rank}.safetensors"))
+    return 0
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    mode, rest = sys.argv[1], sys.argv[2:]
+    if mode == "train":
+        raise SystemExit(main(rest, data=toy_source(), model_builder=tiny_model))
+    if mode == "ddp":
+        raise SystemExit(_ddp_worker(rest[0]))
+    raise SystemExit(f"unknown mode {mode}")

@@ -101,7 +101,31 @@ def coarse_loss(
     Returns:
         scalar loss.
     """
-    dist = torch.sqrt((2.0 - 2.0 * (img_feats_c @ pcd_feats_c.T)).clamp(min=0.0) + 1e-8)
+    return coarse_loss_from_similarity(
+        img_feats_c @ pcd_feats_c.T, gt_img_idx, gt_pcd_idx, ratio_img, ratio_pcd,
+        reference_overlap_bug=reference_overlap_bug, pos_threshold=pos_threshold, neg_threshold=neg_threshold,
+        pos_margin=pos_margin, neg_margin=neg_margin, pos_optimal=pos_optimal, neg_optimal=neg_optimal,
+        log_scale=log_scale)
+
+
+def coarse_loss_from_similarity(
+    similarity: Tensor,
+    gt_img_idx: Tensor,
+    gt_pcd_idx: Tensor,
+    ratio_img: Tensor,
+    ratio_pcd: Tensor,
+    *,
+    reference_overlap_bug: bool = False,
+    pos_threshold: float = 0.3,
+    neg_threshold: float = 0.2,
+    pos_margin: float = 0.1,
+    neg_margin: float = 1.4,
+    pos_optimal: float = 0.1,
+    neg_optimal: float = 1.4,
+    log_scale: float = 40.0,
+) -> Tensor:
+    """:func:`coarse_loss` on a given (M, N) cosine-similarity matrix (FS-I2P's HTS max-over-levels score map)."""
+    dist = torch.sqrt((2.0 - 2.0 * similarity).clamp(min=0.0) + 1e-8)
     min_ov = torch.zeros_like(dist)
     max_ov = torch.zeros_like(dist)
     r_i = ratio_img.to(dist.dtype)

@@ -82,7 +82,6 @@ class TransformerConfig:
 
     d_model: int = 256
     heads: int = 4
-    ffn_dim: int = 512
     blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
     fourier_frequencies: int = 10  # L: frequencies 2^0 .. 2^(L-1), no pi
 

@@ -39,7 +39,6 @@ model:
   transformer:              # sec. 3.4
     d_model: 256
     heads: 4
-    ffn_dim: 512
     blocks: [self, cross, self, cross, self, cross]
     fourier_frequencies: 10
   patches:                  # sec. 3.5

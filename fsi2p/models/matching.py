@@ -197,14 +197,33 @@ def coarse_matching(
         img_idx (C,), pcd_idx (C,) long in the ORIGINAL numbering; scores (C,) = feature distances S
         (smaller is better).
     """
-    dev = img_feats.device
-    img_valid = (
-        torch.arange(img_feats.shape[0], device=dev) if img_masks is None else torch.nonzero(img_masks).squeeze(1)
-    )
-    pcd_valid = (
-        torch.arange(pcd_feats.shape[0], device=dev) if pcd_masks is None else torch.nonzero(pcd_masks).squeeze(1)
-    )
-    dist = feature_distance(img_feats[img_valid], pcd_feats[pcd_valid])
+    if img_masks is None:
+        img_masks = torch.ones(img_feats.shape[0], dtype=torch.bool, device=img_feats.device)
+    if pcd_masks is None:
+        pcd_masks = torch.ones(pcd_feats.shape[0], dtype=torch.bool, device=pcd_feats.device)
+    return coarse_matching_scores(img_feats @ pcd_feats.T, img_masks, pcd_masks, num_correspondences, k,
+                                  distance_threshold)
+
+
+def coarse_matching_scores(
+    similarity: Tensor,
+    img_masks: Tensor,
+    pcd_masks: Tensor,
+    num_correspondences: int = 96,
+    k: int = 3,
+    distance_threshold: float | None = 0.75,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`coarse_matching` on a given (M, N) cosine score map (FS-I2P's HTS max-over-levels map).
+
+    The distance is ``sqrt(2 - 2 s + 1e-8)``, i.e. the unit-feature distance when ``s`` is a cosine.
+    """
+    img_valid = torch.nonzero(img_masks).squeeze(1)
+    pcd_valid = torch.nonzero(pcd_masks).squeeze(1)
+    sub = similarity[img_valid][:, pcd_valid]
+    dist = torch.sqrt((2.0 - 2.0 * sub).clamp(min=0.0) + 1e-8)
+    if dist.numel() == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=similarity.device)
+        return empty, empty, dist.new_zeros(0)
     rows, cols = mutual_topk_select(dist, k, largest=False, mutual=True)
     scores = dist[rows, cols]
     if distance_threshold is not None:

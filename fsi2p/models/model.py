@@ -1,0 +1,244 @@
+"""The assembled registration network: 2D3D-MATR baseline and FS-I2P in ONE code path.
+
+    image ─ ImageBackbone ─┬─ fine map (1, Cf, H, W) ──────────────────────────────┐
+                           └─ 1/8 map ─┐                                          │
+    cloud ─ PointBackbone ─┬─ fine (N0, Cf) ───────────────────────────────────────┤
+                           └─ coarse (N3, Cc) ─ FusionModule ─ FeaturePyramid ─ [interaction] ─ score map
+                                                                 (3 image levels)   (Focus/Sweep, DLAS)  (HTS)
+    score map ─ coarse mutual top-k ─ fine matching inside matched patches ─ (u, v) <-> (x, y, z)
+
+Every ablation of the paper is a switch in :class:`fsi2p.config.ModelConfig` (``interaction.*``, ``policy.*``);
+with ``interaction.enabled = False`` the network is the baseline ("Base", Table 2's M1).
+
+Training uses the ground truth in the :class:`~fsi2p.records.Batch` (depth, transform, correspondences); inference
+needs only image, K and cloud. Without depth no image patch is dropped (the baseline drops depthless patches).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fsi2p.config import ModelConfig
+from fsi2p.models.image_backbone import ImageBackbone
+from fsi2p.models.losses import coarse_loss_from_similarity, fine_loss
+from fsi2p.models.matching import coarse_matching_scores, fine_matching, unique_pairs
+from fsi2p.models.patches import (apply_transform, back_project, gather_image_patches, node_correspondences,
+                                  patchify, pixel_grid, point_to_node_partition, render)
+from fsi2p.models.point_backbone import PointBackbone
+from fsi2p.models.transformer import FeaturePyramid, FusionModule, tokens_to_map
+
+
+@dataclass
+class ImagePatches:
+    """Image patches of all levels, concatenated (M = sum of level sizes).
+
+    pixel_indices: list per level of (M_k, P_k) flat pixel indices (v * W + u).
+    node_masks: (M,) bool, patch usable for matching (has depth, when depth is given).
+    offsets: (L + 1,) start of each level in the concatenated numbering.
+    """
+
+    pixel_indices: list[Tensor]
+    node_masks: Tensor
+    offsets: list[int]
+
+
+class I2PModel(nn.Module):
+    """Image-to-point-cloud matcher. ``forward(batch) -> dict``; ``compute_loss(batch, outputs) -> dict``."""
+
+    def __init__(self, cfg: ModelConfig, depth_limit: float = 6.0):
+        super().__init__()
+        self.cfg = cfg
+        self.depth_limit = depth_limit
+        b, t, p = cfg.backbone, cfg.transformer, cfg.patches
+        if b.image_encoder != "resnet":
+            raise ValueError(f"image encoder {b.image_encoder!r} is not available in this build")
+        self.image_backbone = ImageBackbone(b.image_in_channels, b.image_base_channels, b.image_out_channels)
+        self.point_backbone = PointBackbone(b.point_in_channels, b.point_init_channels, b.point_out_channels,
+                                            b.kernel_size, b.init_radius, b.init_sigma, num_stages=4)
+        image_coarse = 4 * b.image_base_channels  # the backbone's 1/8 map width
+        point_coarse = b.point_init_channels * 16  # encoder4 width
+        self.fusion = FusionModule(image_coarse, point_coarse, t.d_model, t.heads, t.blocks, t.fourier_frequencies,
+                                   grid_size=tuple(p.coarse_size))
+        self.pyramid = FeaturePyramid(t.d_model, p.num_levels)
+        self.level_sizes = FeaturePyramid.level_sizes(tuple(p.coarse_size), p.num_levels)
+        self.interaction = build_interaction(cfg, self.level_sizes)
+
+    # ------------------------------------------------------------------------------------------------ encoding
+    def _image_patches(self, height: int, width: int, img_masks: Tensor, device: torch.device) -> ImagePatches:
+        """Patchify every level; a patch is usable when any of its pixels has depth (all usable without depth)."""
+        indices, masks, offsets = [], [], [0]
+        for gh, gw in self.level_sizes:
+            idx = patchify(height, width, gh, gw, self.cfg.patches.stride, device=device)  # (gh*gw, P)
+            indices.append(idx)
+            masks.append(img_masks[idx].any(dim=1))
+            offsets.append(offsets[-1] + idx.shape[0])
+        return ImagePatches(indices, torch.cat(masks), offsets)
+
+    def forward(self, batch: Any) -> dict[str, Any]:
+        """batch: :class:`fsi2p.records.Batch` (batch size 1). Returns features, patches and, in eval mode, matches.
+
+        Keys: img_feats_c (M, d) and pcd_feats_c (N3, d) L2-normalised; similarity (M, N3) coarse score map;
+        img_feats_f (H*W, Cf), pcd_feats_f (N0, Cf) L2-normalised; img_points (H*W, 3) camera frame (zeros without
+        depth), img_masks (H*W,); patches (ImagePatches); pcd_node_* partition; level_depths (L,) int when an
+        interaction runs; in eval mode also corr_pixels (M', 2) float (u, v), corr_points (M', 3) cloud frame,
+        corr_scores (M',), coarse_img_idx, coarse_pcd_idx.
+        """
+        image, K = batch.image, batch.K
+        height, width = image.shape[-2:]
+        device = image.device
+        points = batch.points
+
+        img_maps = self.image_backbone(image)
+        pcd_maps = self.point_backbone(batch.feats, points, batch.neighbors, batch.subsampling, batch.upsampling)
+
+        img_tokens, pcd_tokens = self.fusion(img_maps[-1], pcd_maps[-1], points[-1])
+        level_maps, _ = self.pyramid(tokens_to_map(img_tokens, tuple(self.cfg.patches.coarse_size)))
+        out: dict[str, Any] = {}
+        if self.interaction is not None:
+            level_maps, level_pcd, extra = self.interaction(level_maps, pcd_tokens)
+            out.update(extra)
+        else:
+            level_pcd = [pcd_tokens] * len(level_maps)
+        img_c, pcd_c, similarity = self._score_map(level_maps, level_pcd)
+
+        if batch.depth is not None:
+            pts, msk = back_project(batch.depth[0], K, self.depth_limit)
+            img_points, img_masks = pts.reshape(-1, 3), msk.reshape(-1)
+        else:
+            img_points = torch.zeros(height * width, 3, device=device, dtype=image.dtype)
+            img_masks = torch.ones(height * width, dtype=torch.bool, device=device)
+        patches = self._image_patches(height, width, img_masks, device)
+        if not self.cfg.interaction.hts:
+            # without hierarchical top-k selection only the finest level's patches compete (Table 2, M2/M6)
+            patches.node_masks[patches.offsets[1]:] = False
+        knn_idx, knn_masks, node_masks = point_to_node_partition(points[0], points[-1], self.cfg.patches.point_limit,
+                                                                 self.cfg.patches.min_node_size)
+        out.update(
+            img_feats_c=img_c, pcd_feats_c=pcd_c, similarity=similarity,
+            img_feats_f=F.normalize(img_maps[0][0].flatten(1).t(), dim=1),
+            pcd_feats_f=F.normalize(pcd_maps[0], dim=1),
+            img_points=img_points, img_masks=img_masks, patches=patches,
+            pcd_node_knn_indices=knn_idx, pcd_node_knn_masks=knn_masks, pcd_node_masks=node_masks,
+        )
+        if not self.training:
+            out.update(self._match(out, width))
+        return out
+
+    def _score_map(self, level_maps: list[Tensor], level_pcd: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """Coarse features and the (M, N3) cosine score map.
+
+        Image tokens of all levels are concatenated; with per-level point features (FS-I2P) the score is the
+        element-wise max over levels of cos(image tokens, level point features) — Hierarchical Top-k Selection.
+        With one shared point feature (the baseline) this is plain cosine similarity.
+        """
+        img_c = F.normalize(torch.cat([m[0].flatten(1).t() for m in level_maps], dim=0), dim=1)
+        pcd_levels = [F.normalize(p, dim=1) for p in level_pcd]
+        similarity = img_c @ pcd_levels[0].t()
+        for p in pcd_levels[1:]:
+            if p is not level_pcd[0]:
+                similarity = torch.maximum(similarity, img_c @ p.t())
+        return img_c, pcd_levels[-1], similarity
+
+    # ------------------------------------------------------------------------------------------------ matching
+    @torch.no_grad()
+    def _match(self, out: dict[str, Any], width: int) -> dict[str, Tensor]:
+        """Coarse patch matches, then fine pixel-point matches inside them, per level (reference 3.7-3.8)."""
+        m = self.cfg.matching
+        patches: ImagePatches = out["patches"]
+        img_idx, pcd_idx, _ = coarse_matching_scores(out["similarity"], patches.node_masks, out["pcd_node_masks"],
+                                                     m.num_correspondences, m.coarse_topk, m.coarse_threshold)
+        pix_all, pt_all = [], []
+        for level, idx in enumerate(patches.pixel_indices):
+            lo, hi = patches.offsets[level], patches.offsets[level + 1]
+            sel = (img_idx >= lo) & (img_idx < hi)
+            if not bool(sel.any()):
+                continue
+            pix, pt, _ = fine_matching(idx[img_idx[sel] - lo], out["pcd_node_knn_indices"][pcd_idx[sel]],
+                                       out["pcd_node_knn_masks"][pcd_idx[sel]], out["img_feats_f"],
+                                       out["pcd_feats_f"], k=m.fine_topk, threshold=m.fine_threshold)
+            pix_all.append(pix)
+            pt_all.append(pt)
+        device = out["img_feats_f"].device
+        if pix_all:
+            pix, pt = unique_pairs(torch.cat(pix_all), torch.cat(pt_all), out["pcd_feats_f"].shape[0])[:2]
+        else:
+            pix = pt = torch.zeros(0, dtype=torch.long, device=device)
+        scores = (out["img_feats_f"][pix] * out["pcd_feats_f"][pt]).sum(-1)
+        pixels = torch.stack([pix % width, torch.div(pix, width, rounding_mode="floor")], dim=1).float()
+        return dict(corr_pixels=pixels, corr_pixel_indices=pix, corr_point_indices=pt, corr_scores=scores,
+                    coarse_img_idx=img_idx, coarse_pcd_idx=pcd_idx)
+
+    # ------------------------------------------------------------------------------------------------ losses
+    def ground_truth_patches(self, batch: Any, out: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Bilateral-overlap patch correspondences of all levels (image indices with level offsets)."""
+        p = self.cfg.patches
+        T = batch.transform
+        height, width = batch.image.shape[-2:]
+        img_pixels = pixel_grid(height, width, device=T.device).reshape(-1, 2)
+        patches: ImagePatches = out["patches"]
+        pcd_cam = apply_transform(batch.points[0], T)
+        pcd_pix = render(pcd_cam, batch.K)
+        knn_idx, knn_masks = out["pcd_node_knn_indices"], out["pcd_node_knn_masks"]
+        pad = lambda x, v: torch.cat([x, torch.full_like(x[:1], v)], dim=0)  # noqa: E731 - index N = padding
+        pcd_points = pad(pcd_cam, 1e10)[knn_idx]
+        pcd_pixels = pad(pcd_pix, 1e10)[knn_idx]
+        results = []
+        for level, idx in enumerate(patches.pixel_indices):
+            pts, pix, msk, node_msk = gather_image_patches(out["img_points"], img_pixels, out["img_masks"], idx)
+            lo, hi = patches.offsets[level], patches.offsets[level + 1]
+            node_msk = node_msk & patches.node_masks[lo:hi]
+            i, j, ri, rp = node_correspondences(pts, pix, msk, pcd_points, pcd_pixels, knn_masks, node_msk,
+                                                out["pcd_node_masks"], r3d=0.0375, r2d=8.0)
+            results.append((i + lo, j, ri, rp))
+        return tuple(torch.cat([r[k] for r in results]) for k in range(4))  # type: ignore[return-value]
+
+    def compute_loss(self, batch: Any, out: dict[str, Any]) -> dict[str, Tensor]:
+        """Coarse + fine circle losses (reference 4); with DLAS also the REINFORCE term (FS-I2P)."""
+        lc = self.cfg.loss
+        if batch.depth is None or batch.transform is None or batch.corr_indices is None:
+            raise ValueError("training needs depth, transform and ground-truth correspondences in the batch")
+        with torch.no_grad():
+            gt = self.ground_truth_patches(batch, out)
+        coarse = coarse_loss_from_similarity(
+            out["similarity"], *gt, reference_overlap_bug=lc.reference_overlap_bug,
+            pos_threshold=lc.coarse_positive_overlap, neg_threshold=lc.coarse_negative_overlap,
+            pos_margin=lc.coarse_positive_margin, neg_margin=lc.coarse_negative_margin,
+            pos_optimal=lc.coarse_positive_optimal, neg_optimal=lc.coarse_negative_optimal,
+            log_scale=lc.coarse_scale)
+        height, width = batch.image.shape[-2:]
+        pcd_cam = apply_transform(batch.points[0], batch.transform)
+        fine, f_recall = fine_loss(
+            out["img_feats_f"], out["pcd_feats_f"], batch.corr_pixels, batch.corr_indices,
+            out["img_points"].reshape(height, width, 3), pcd_cam, render(pcd_cam, batch.K),
+            max_samples=lc.fine_max_samples,
+            pos_radius_3d=lc.fine_positive_radius_3d, neg_radius_3d=lc.fine_negative_radius_3d,
+            pos_radius_2d=lc.fine_positive_radius_2d, neg_radius_2d=lc.fine_negative_radius_2d,
+            pos_margin=lc.fine_positive_margin, neg_margin=lc.fine_negative_margin,
+            pos_optimal=lc.fine_positive_optimal, neg_optimal=lc.fine_negative_optimal, log_scale=lc.fine_scale)
+        matching = lc.coarse_weight * coarse + lc.fine_weight * fine
+        losses = {"loss": matching, "coarse_loss": coarse.detach(), "fine_loss": fine.detach(),
+                  "fine_recall": f_recall.detach(), "gt_patch_pairs": torch.tensor(float(gt[0].numel()))}
+        if self.interaction is not None and hasattr(self.interaction, "policy_loss"):
+            losses.update(self.interaction.policy_loss(matching, out))
+            losses["loss"] = losses["loss_total"]
+            del losses["loss_total"]
+        return losses
+
+
+def build_interaction(cfg: ModelConfig, level_sizes: list[tuple[int, int]]) -> nn.Module | None:
+    """The FS-I2P hierarchical interaction module for ``cfg.interaction`` (None for the baseline)."""
+    if not cfg.interaction.enabled:
+        return None
+    from fsi2p.models.focus_sweep import HierarchicalInteraction  # FS-I2P only
+
+    return HierarchicalInteraction(cfg, level_sizes)
+
+
+def build_model(cfg: ModelConfig, depth_limit: float = 6.0) -> I2PModel:
+    """The network for a model config (the trainer's and evaluator's single entry point)."""
+    return I2PModel(cfg, depth_limit=depth_limit)

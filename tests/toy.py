@@ -45,7 +45,7 @@ def toy_pair(height: int = 96, width: int = 128, seed: int = 0) -> Pair:
     image = np.clip(60 + 170 * shade + tex, 0, 255)
     image = np.repeat(image[..., None], 3, axis=2).astype(np.uint8)
     T = se3.make_transform(se3.rodrigues(rng.normal(size=3), 0.3), rng.normal(size=3) * 0.2)  # cloud -> camera
-    cloud_cam = pts[valid][:: 2]
+    cloud_cam = pts[valid][::4]
     cloud = se3.apply(se3.inverse(T), cloud_cam.astype(np.float64)).astype(np.float32)
     pix, idx = gt_correspondences(depth.astype(np.float32), cloud, K, T)
     return Pair(image=image, K=K, cloud=cloud, depth=depth.astype(np.float32), transform=T, scene="toy",
@@ -76,3 +76,56 @@ def toy_batch(seed: int = 0, with_depth: bool = True):
         pair.depth = None
     limits = calibrate_neighbor_limits([pair.cloud], voxel_size=0.05)
     return collate([pair], CollateConfig(voxel_size=0.05, neighbor_limits=limits))
+
+
+def toy_named_config(name: str, **fields):
+    """The ModelConfig of a shipped config (e.g. ``"ablation-m7"``) shrunk to the toy pair's size.
+
+    Keeps the config's interaction / policy switches (focus, sweep, hts, depth, token order, layer type, DLAS) and
+    replaces the widths by :func:`toy_model_config`'s, the windows by (4, 2, 1) (levels 12x16, 6x8, 3x4: 12 windows
+    each) and the SSM / policy sizes by tiny ones. ``fields`` set more fields as in :func:`toy_model_config`.
+    """
+    import dataclasses
+
+    from fsi2p.config import load_config
+
+    model = load_config(name).model
+    cfg = toy_model_config()
+    interaction = dataclasses.replace(model.interaction, window_sizes=(4, 2, 1), d_state=4, expand=1.0, heads=2,
+                                      scan_backend="torch")
+    policy = dataclasses.replace(model.policy, hidden=16)
+    cfg = dataclasses.replace(cfg, interaction=interaction, policy=policy)
+    for key, value in fields.items():
+        section, field_name = key.split("__")
+        setattr(getattr(cfg, section), field_name, value)
+    return cfg
+
+
+TINY_LEVELS = [(6, 8), (3, 4), (2, 2)]  # levels of a 6x8 coarse grid (ceil halves)
+
+
+def tiny_interaction_config(**fields):
+    """ModelConfig for module tests of the FS-I2P interaction: d_model 16, levels 6x8, 3x4, 2x2, windows 2/1/1,
+    SSM d_state 4 and expand 1, policy hidden 8, torch scan backend. ``fields``: ``name=value`` sets
+    ``interaction.name``; ``section__name=value`` sets any section."""
+    from fsi2p.config import ModelConfig
+
+    cfg = ModelConfig()
+    cfg.transformer.d_model, cfg.transformer.heads = 16, 2
+    cfg.patches.coarse_size = (6, 8)
+    ic = cfg.interaction
+    ic.enabled, ic.window_sizes, ic.d_state, ic.expand, ic.heads = True, (2, 1, 1), 4, 1.0, 2
+    ic.scan_backend = "torch"
+    cfg.policy.hidden = 8
+    for key, value in fields.items():
+        section, name = key.split("__") if "__" in key else ("interaction", key)
+        setattr(getattr(cfg, section), name, value)
+    return cfg
+
+
+def tiny_interaction_inputs(seed: int = 0, points: int = 5, width: int = 16):
+    """Level maps [(1, width, h, w) for TINY_LEVELS] and (points, width) point tokens, seeded."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(1, width, h, w, generator=g) for h, w in TINY_LEVELS], torch.randn(points, width, generator=g)

@@ -1,5 +1,6 @@
-# The baseline at a size that trains on a 2-core CPU: 192x256 images (1/8 map = the 24x32 coarse grid),
-# 5 cm voxels, quarter widths. Same code path and losses as the paper-size configs.
+# The baseline at a size that trains on a 2-core CPU: 192x256 images (1/8 map = the 24x32 coarse grid, so image
+# patches cover the same view angles as at 480x640), the paper's 2.5 cm voxel pyramid on an 8000-point random
+# subset, quarter widths, and a 10x learning rate (short CPU budgets). Same code path and losses as the paper.
 inherit: baseline-7scenes
 name: baseline-cpu-small
 data:
@@ -7,7 +8,7 @@ data:
   train_max_points: 8000
   test_max_points: 8000
   overlap_threshold: 0.3
-  voxel_size: 0.05            # stages at 0.05 (raw), 0.1, 0.2, 0.4 m
+  voxel_size: 0.025           # stages: raw subset, 0.05, 0.1, 0.2 m (as the paper)
   num_workers: 1
 model:
   backbone:
@@ -15,8 +16,6 @@ model:
     image_out_channels: 64
     point_init_channels: 32   # coarse: 512 channels
     point_out_channels: 64
-    init_radius: 0.125        # 2.5 x voxel
-    init_sigma: 0.1           # 2.0 x voxel
   transformer:
     d_model: 128
     heads: 4
@@ -24,5 +23,7 @@ model:
     coarse_size: [24, 32]     # 8x8-pixel patches at 192x256; levels 24x32, 12x16, 6x8
     point_limit: 64
 train:
-  epochs: 10
+  epochs: 12
+  lr: 1.0e-3
   log_every: 10
+  max_val_pairs: 24

@@ -144,8 +144,17 @@ class InteractionConfig:
     hts: bool = True  # hierarchical top-k selection
     depth: int = 2  # MLayer iterations per level when the policy is off
     window_sizes: tuple[int, ...] = (8, 4, 2)  # sweep window per level
-    token_order: Literal["paper", "raster", "reverse", "column", "bidirectional"] = "paper"
-    layer_type: Literal["mamba", "transformer", "swin"] = "mamba"
+    token_order: Literal["paper", "raster", "reverse", "column", "bidirectional"] = "paper"  # Sweep stream order
+    layer_type: Literal["mamba", "transformer", "swin"] = "mamba"  # rebuttal: Mamba vs Transformer vs Swin layers
+    # SSM sizes (Mamba / VMamba-v0 defaults; the paper gives none): E = expand * d_model
+    d_state: int = 16
+    expand: float = 2.0
+    d_conv: int = 4  # Sweep: causal depthwise conv1d over the hybrid stream
+    focus_d_conv: int = 3  # Focus: depthwise 'same' conv2d of SS2D (odd)
+    dt_rank: int | Literal["auto"] = "auto"  # auto = ceil(d_model / 16)
+    mlp_ratio: float = 0.0  # Sweep block's MLP branch (0 = none, VMamba v0)
+    heads: int = 4  # attention heads of the transformer / swin layer types
+    scan_backend: Literal["auto", "ref", "torch", "fused", "chunked", "mamba_ssm"] = "auto"  # fsi2p.models.ssm
 
 
 @dataclass
@@ -154,7 +163,10 @@ class PolicyConfig:
 
     enabled: bool = False
     l_max: int = 3
-    reward_weights: tuple[float, float] = (1.0, 1.0)  # xi_1, xi_2
+    reward_weights: tuple[float, float] = (1.0, 1.0)  # loss weights xi_1 (matching L_i), xi_2 (REINFORCE L_r)
+    hidden: int = 128  # policy MLP width: LN(4C) -> Linear(4C, hidden) -> ReLU -> Linear(hidden, l_max + 1)
+    reward_delta: float = 1e-6  # R = 1 / (L_i + delta)
+    baseline_momentum: float = 0.9  # EMA baseline B <- m B + (1 - m) R (paper: epsilon = 1 - m)
 
 
 @dataclass
@@ -623,6 +635,7 @@ def validate_config(cfg: Config) -> None:
     if len(m.interaction.window_sizes) != m.patches.num_levels:
         raise FsI2PError(f"model.interaction.window_sizes needs {m.patches.num_levels} values "
                          f"(model.patches.num_levels), got {list(m.interaction.window_sizes)}")
+    _validate_interaction(m)
     positive("train.epochs", t.epochs)
     positive("train.max_iterations", t.max_iterations, allow_none=True)
     positive("train.lr", t.lr)
@@ -641,3 +654,38 @@ def validate_config(cfg: Config) -> None:
     positive("eval.repeats", cfg.eval.repeats)
     if not 0.0 < cfg.eval.confidence < 1.0:
         raise FsI2PError(f"eval.confidence must be in (0, 1), got {cfg.eval.confidence}")
+
+
+def _validate_interaction(m: ModelConfig) -> None:
+    """FS-I2P interaction / DLAS fields (window divisibility is checked where the level sizes are known)."""
+    ic, pc = m.interaction, m.policy
+    if ic.depth < 0:
+        raise FsI2PError(f"model.interaction.depth must be >= 0, got {ic.depth}")
+    if min(ic.window_sizes) < 1:
+        raise FsI2PError(f"model.interaction.window_sizes must be >= 1, got {list(ic.window_sizes)}")
+    for key in ("d_state", "d_conv", "focus_d_conv", "heads"):
+        if getattr(ic, key) < 1:
+            raise FsI2PError(f"model.interaction.{key} must be >= 1, got {getattr(ic, key)}")
+    if ic.expand <= 0:
+        raise FsI2PError(f"model.interaction.expand must be > 0, got {ic.expand}")
+    if ic.mlp_ratio < 0:
+        raise FsI2PError(f"model.interaction.mlp_ratio must be >= 0, got {ic.mlp_ratio}")
+    if ic.dt_rank != "auto" and ic.dt_rank < 1:
+        raise FsI2PError(f"model.interaction.dt_rank must be 'auto' or >= 1, got {ic.dt_rank}")
+    if ic.focus_d_conv % 2 == 0:
+        raise FsI2PError(f"model.interaction.focus_d_conv must be odd (a 'same' 2-D conv), got {ic.focus_d_conv}")
+    if ic.layer_type != "mamba":
+        if m.transformer.d_model % ic.heads:
+            raise FsI2PError(f"model.interaction.heads={ic.heads} does not divide "
+                             f"model.transformer.d_model={m.transformer.d_model}")
+        if ic.token_order != "paper":
+            raise FsI2PError(f"model.interaction.token_order={ic.token_order!r} needs layer_type=mamba "
+                             f"(attention ignores the stream order); got layer_type={ic.layer_type!r}")
+    if pc.l_max < 1:
+        raise FsI2PError(f"model.policy.l_max must be >= 1, got {pc.l_max}")
+    if pc.hidden < 1:
+        raise FsI2PError(f"model.policy.hidden must be >= 1, got {pc.hidden}")
+    if pc.reward_delta <= 0:
+        raise FsI2PError(f"model.policy.reward_delta must be > 0, got {pc.reward_delta}")
+    if not 0.0 <= pc.baseline_momentum < 1.0:
+        raise FsI2PError(f"model.policy.baseline_momentum must be in [0, 1), got {pc.baseline_momentum}")

@@ -81,12 +81,23 @@ model:
     hts: true
     depth: 2
     window_sizes: [8, 4, 2]
-    token_order: paper
-    layer_type: mamba
+    token_order: paper      # Sweep stream order: paper (window-wise) | raster | reverse | column | bidirectional
+    layer_type: mamba       # mamba | transformer | swin (the rebuttal's comparison)
+    d_state: 16             # SSM sizes: Mamba / VMamba-v0 defaults (the paper gives none)
+    expand: 2.0
+    d_conv: 4               # Sweep's causal conv1d
+    focus_d_conv: 3         # Focus's SS2D 3x3 depthwise conv
+    dt_rank: auto           # ceil(d_model / 16)
+    mlp_ratio: 0.0
+    heads: 4                # transformer / swin layer types only
+    scan_backend: auto      # selective-scan backend (fsi2p.models.ssm)
   policy:                   # FS-I2P dynamic layer allocation (DLAS), actions {0..l_max}
     enabled: false
     l_max: 3
-    reward_weights: [1.0, 1.0]
+    reward_weights: [1.0, 1.0]   # xi_1, xi_2: L_total = xi_1 L_i + xi_2 L_r
+    hidden: 128
+    reward_delta: 1.0e-6      # R = 1 / (L_i + delta)
+    baseline_momentum: 0.9    # B <- 0.9 B + 0.1 R
 train:                      # sec. 6
   epochs: 20
   max_iterations: null      # optimizer steps; replaces epochs as the stopping rule when set

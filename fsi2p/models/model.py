@@ -55,7 +55,11 @@ class I2PModel(nn.Module):
         self.cfg = cfg
         self.depth_limit = depth_limit
         b, t, p = cfg.backbone, cfg.transformer, cfg.patches
-        if b.image_encoder != "resnet":
+        if b.image_encoder == "dinov2":
+            from fsi2p.models.dinov2 import build_dinov2_encoder  # checks the local weights; ViT not built yet
+
+            build_dinov2_encoder(b)
+        elif b.image_encoder != "resnet":
             raise ValueError(f"image encoder {b.image_encoder!r} is not available in this build")
         self.image_backbone = ImageBackbone(b.image_in_channels, b.image_base_channels, b.image_out_channels)
         self.point_backbone = PointBackbone(b.point_in_channels, b.point_init_channels, b.point_out_channels,

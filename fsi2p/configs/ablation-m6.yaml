@@ -1,0 +1,16 @@
+# Table 2, M6: Focus + Sweep + DLAS, no HTS (only the finest level interacts and is matched).
+# Focus true, Sweep true, HTS false, DLAS true. Built on fsi2p-cpu-small (what trains here); the paper-size
+# run is fsi2p-rgbdv2 (Table 2 is on RGB-D V2) with the same model.interaction / model.policy keys as overrides.
+inherit: fsi2p-cpu-small
+name: ablation-m6
+model:
+  interaction:
+    enabled: true
+    focus: true
+    sweep: true
+    hts: false
+    depth: 2
+  policy:
+    enabled: true
+train:
+  find_unused_parameters: true

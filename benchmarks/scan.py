@@ -291,7 +291,9 @@ def markdown(rep: dict) -> str:
         f"torch {m['torch']}, numba {m['numba']}. Load average at start / end: "
         f"{', '.join(f'{x:.1f}' for x in m['loadavg_start'])} / {', '.join(f'{x:.1f}' for x in m['loadavg_end'])} "
         "— a shared VM (up to 8 jobs on 2 vCPUs), so wall times are noisy; each backend ran in its own process, "
-        "after one warm-up run per length.",
+        "after one warm-up run per length. With 2 threads, torch's OpenMP workers compete with the other jobs "
+        "for the 2 vCPUs (its CPU time then far exceeds its 1-thread time for the same work), so the 1-thread "
+        "table is the like-for-like comparison here.",
     ]
     for n, part in rep["threads"].items():
         res, rat = part["results"], part["ratios"]

@@ -375,3 +375,18 @@ def test_nan_propagates(backend: str) -> None:
     y = selective_scan(**args, delta_softplus=sp, backend=backend)
     assert torch.isnan(y[0, 1, 7:]).all() and torch.isfinite(y[0, 1, :7]).all()
     assert torch.isfinite(y[0, [0, 2, 3]]).all()
+
+
+@pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not installed")
+def test_fused_backward_keeps_torch_thread_count():
+    """numba's OpenMP layer must not change torch's intra-op thread count (it shares libgomp)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        u = torch.randn(1, 8, 20, requires_grad=True)
+        y = selective_scan(u, torch.rand(1, 8, 20), -torch.rand(8, 4), torch.randn(1, 4, 20), torch.randn(1, 4, 20),
+                           backend="fused")
+        y.sum().backward()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

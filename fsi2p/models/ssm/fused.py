@@ -460,8 +460,8 @@ def num_threads() -> int:
 def _run_jobs(kernel, njobs: int, *args) -> None:
     """Run ``kernel(j0, j1, *args)`` over [0, njobs) split into contiguous ranges, one per worker thread.
 
-    The kernels are ``nogil``, so plain Python threads run them in parallel; this avoids numba's
-    ``parallel=True`` (twice the compile time, and a threading layer of its own beside torch's)."""
+    Used for the forward kernel: it is ``nogil``, so plain Python threads run it in parallel, at half the compile
+    time of numba's ``parallel=True``."""
     global _POOL
     workers = min(num_threads(), njobs)
     if workers <= 1:
@@ -477,8 +477,8 @@ def _run_jobs(kernel, njobs: int, *args) -> None:
 
 
 def _tiles(batch: int, groups: int, Eg: int) -> int:
-    """Channel tiles per group for the backward: about two jobs per numba thread, so partial dB/dC buffers stay
-    few (the backward runs on numba's threads, see :func:`num_threads`)."""
+    """Channel tiles per group for the backward: about two jobs per numba thread (the backward is a numba
+    ``prange``), few enough that the partial dB/dC buffers stay small."""
     threads = numba.get_num_threads() if AVAILABLE else 1
     return max(1, min(Eg, -(-2 * threads // (batch * groups))))
 
@@ -519,6 +519,10 @@ class _FusedScanFn(torch.autograd.Function):
         nb, E, L = u.shape
         N = A.shape[1]
         G = Bt.shape[1]
+        # numba's OpenMP layer shares libgomp with torch: starting it (even numba.get_num_threads) sets the
+        # OpenMP thread count to NUMBA_NUM_THREADS (all cores). Follow torch's count and restore it afterwards.
+        torch_threads = torch.get_num_threads()
+        numba.set_num_threads(max(1, min(torch_threads, numba.config.NUMBA_NUM_THREADS)))
         ntiles = _tiles(nb, G, E // G)
         dtype = _np(u).dtype
         du = np.empty((nb, E, L), dtype)
@@ -541,6 +545,7 @@ class _FusedScanFn(torch.autograd.Function):
             np.empty((njobs, ts, N), dtype), np.empty((njobs, ts, N), dtype), np.empty((njobs, ts, 2), dtype),
             np.empty((njobs, 2, 6, T), dtype),
         )
+        torch.set_num_threads(torch_threads)
         t = torch.from_numpy
         return (
             t(du), t(ddelta), t(dA_b.sum(0)), t(dB_t.sum(2)), t(dC_t.sum(2)),
@@ -565,8 +570,9 @@ def selective_scan_fused(
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Same contract as :func:`fsi2p.models.ssm.ref.selective_scan_ref`, on CPU tensors only.
 
-    y (b, E, L) in u's dtype [, last state (b, E, N) in the compute dtype]. ``chunk_size`` is the backward's
-    recompute window; memory kept for backward is the inputs plus (b, E, ceil(L/T), N) states.
+    y (b, E, L) in u's dtype [, last state (b, E, N) in the compute dtype]. ``chunk_size`` T is the backward's
+    recompute window; memory kept for the backward is the inputs, the (b, E, ceil(L/T), N) chunk-start states
+    and, with z, the pre-gate output (b, E, L).
     """
     _require()
     B, C = check_inputs(u, delta, A, B, C, D, z, delta_bias, h0)

@@ -14,7 +14,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from fsi2p.data.neighbors import build_tree, grid_subsample, radius_count, radius_search
+from fsi2p.data.neighbors import (build_grid, build_tree, grid_subsample, radius_count, radius_search,
+                                  resolve_backend)
 from fsi2p.errors import FsI2PError
 from fsi2p.records import Batch, Pair
 
@@ -34,7 +35,7 @@ def pyramid_points(points: np.ndarray, num_stages: int, voxel_size: float) -> li
 
 def build_pyramid(points: np.ndarray, num_stages: int = 4, voxel_size: float = 0.025, radius_factor: float = 2.5,
                   neighbor_limits: Sequence[int] | None = None, *, trim: bool = True,
-                  workers: int = -1) -> dict[str, list]:
+                  workers: int = -1, backend: str = "auto") -> dict[str, list]:
     """KPConv graph pyramid of one cloud (numpy).
 
     points: (N0, 3). neighbor_limits: ``num_stages`` ints k_i.
@@ -46,6 +47,8 @@ def build_pyramid(points: np.ndarray, num_stages: int = 4, voxel_size: float = 0
       upsampling:  num_stages-1 arrays (N_i, k_{i+1}) int64 into stage i+1 (radius 2 r_i), padded with N_{i+1};
     with r_i = voxel_size * radius_factor * 2**i. trim=True (the reference) cuts each array's columns to its largest
     neighbour count when that is below k_i; trim=False keeps exactly k_i columns. workers: threads per search.
+    backend: "auto" | "scipy" | "numba" (:func:`fsi2p.data.neighbors.resolve_backend`); the arrays are the same
+    except for the order among exactly equidistant neighbours (numba: by index, as the brute-force oracle).
     The columns matter only to max-pooling over neighbours (the strided blocks' shortcut), where a shadow column adds
     a zero to the max; KPConv and the interpolation weight shadows by zero.
     """
@@ -53,19 +56,23 @@ def build_pyramid(points: np.ndarray, num_stages: int = 4, voxel_size: float = 0
         raise FsI2PError(f"neighbor_limits must list {num_stages} ints (run calibrate_neighbor_limits), "
                          f"got {neighbor_limits}")
     limits = [int(k) for k in neighbor_limits]
+    backend = resolve_backend(backend)
     stages = pyramid_points(points, num_stages, voxel_size)
-    trees = [build_tree(p) for p in stages]
+    radii = [voxel_size * radius_factor * 2.0 ** i for i in range(num_stages)]  # doubling is exact: 2 r_i == r_{i+1}
+    # One search index per stage serves all three searches into it: neighbors[i] and subsampling[i] (radius r_i) and
+    # upsampling[i-1] (radius 2 r_{i-1} = r_i). scipy: a KD-tree; numba: a voxel grid with cells of edge r_i.
+    if backend == "numba":
+        index = [{"grid": build_grid(p, r)} for p, r in zip(stages, radii)]
+    else:
+        index = [{"tree": build_tree(p)} for p in stages]
+    opts = dict(trim=trim, workers=workers, backend=backend)
     neighbors, subsampling, upsampling = [], [], []
-    radius = voxel_size * radius_factor
     for i in range(num_stages):
-        neighbors.append(radius_search(stages[i], stages[i], radius, limits[i], tree=trees[i], trim=trim,
-                                       workers=workers))
+        neighbors.append(radius_search(stages[i], stages[i], radii[i], limits[i], **index[i], **opts))
         if i < num_stages - 1:
-            subsampling.append(radius_search(stages[i + 1], stages[i], radius, limits[i], tree=trees[i],
-                                             trim=trim, workers=workers))
-            upsampling.append(radius_search(stages[i], stages[i + 1], 2.0 * radius, limits[i + 1], tree=trees[i + 1],
-                                            trim=trim, workers=workers))
-        radius *= 2.0
+            subsampling.append(radius_search(stages[i + 1], stages[i], radii[i], limits[i], **index[i], **opts))
+            upsampling.append(radius_search(stages[i], stages[i + 1], 2.0 * radii[i], limits[i + 1], **index[i + 1],
+                                            **opts))
     return {"points": stages, "lengths": [len(p) for p in stages], "neighbors": neighbors,
             "subsampling": subsampling, "upsampling": upsampling}
 
@@ -77,7 +84,7 @@ def neighbor_histogram_size(voxel_size: float, radius_factor: float) -> int:
 
 def calibrate_neighbor_limits(clouds: Iterable[np.ndarray], num_stages: int = 4, voxel_size: float = 0.025,
                               radius_factor: float = 2.5, quantile: float = 0.8, min_samples: int = 2000,
-                              workers: int = -1) -> list[int]:
+                              workers: int = -1, backend: str = "auto") -> list[int]:
     """Per-stage neighbour limits as the reference ``calibrate_neighbors_pack_mode``; deterministic given its input.
 
     clouds: iterable of (N, 3) clouds as the model will see them (the reference draws them from the augmented train
@@ -85,7 +92,8 @@ def calibrate_neighbor_limits(clouds: Iterable[np.ndarray], num_stages: int = 4,
     hist_n = :func:`neighbor_histogram_size`; stops once every stage has more than ``min_samples`` points. The limit
     of stage i is the number of histogram bins whose cumulative count is < quantile * total. Like the reference, a
     count equal to the cap falls outside the histogram (``bincount(...)[:hist_n]``); with the cap at 180 it never
-    happens on surface data.
+    happens on surface data. backend: as :func:`build_pyramid` (numba counts exactly as ``radius_count_ref``; scipy
+    may differ for a point at exactly r, which real data never has).
     """
     hist_n = neighbor_histogram_size(voxel_size, radius_factor)
     hists = np.zeros((num_stages, hist_n), dtype=np.int64)
@@ -96,7 +104,7 @@ def calibrate_neighbor_limits(clouds: Iterable[np.ndarray], num_stages: int = 4,
         radius = voxel_size * radius_factor
         for i, pts in enumerate(stages):
             # the reference counts the valid entries of neighbors[i] built with limit hist_n, i.e. min(count, hist_n)
-            counts = np.minimum(radius_count(pts, pts, radius, workers=workers), hist_n)
+            counts = np.minimum(radius_count(pts, pts, radius, workers=workers, backend=backend), hist_n)
             hists[i] += np.bincount(counts, minlength=hist_n)[:hist_n]
             radius *= 2.0
         if hists.sum(axis=1).min() > min_samples:
@@ -119,6 +127,7 @@ class CollateConfig:
     radius_factor: float = 2.5
     neighbor_limits: list[int] | None = field(default=None)
     workers: int = -1  # threads per neighbour search; set 1 when many DataLoader workers collate at once
+    neighbor_backend: str = "auto"  # "auto" (numba if it imports) | "scipy" | "numba" (~3x less CPU, same arrays)
 
 
 def image_tensor(image: np.ndarray, grayscale: bool = True) -> torch.Tensor:
@@ -148,7 +157,7 @@ def collate(pairs: list[Pair], cfg: CollateConfig) -> Batch:
     if not np.isfinite(cloud).all():
         raise FsI2PError(f"cloud has {int((~np.isfinite(cloud)).any(axis=1).sum())} points with NaN or inf")
     pyr = build_pyramid(cloud, cfg.num_stages, cfg.voxel_size, cfg.radius_factor, cfg.neighbor_limits,
-                        workers=cfg.workers)
+                        workers=cfg.workers, backend=cfg.neighbor_backend)
     depth = None
     if pair.depth is not None:
         depth = torch.from_numpy(np.ascontiguousarray(pair.depth, dtype=np.float32)).unsqueeze(0)

@@ -1,4 +1,4 @@
-"""Grid subsampling and radius neighbours for the KPConv point pyramid (numpy/scipy only).
+"""Grid subsampling and radius neighbours for the KPConv point pyramid (numpy/scipy; numba optional).
 
 They replace vision3d's C++ ``grid_subsampling`` and nanoflann ``radius_neighbors`` (2D3D-MATR reference, §2, §7):
 
@@ -8,13 +8,28 @@ They replace vision3d's C++ ``grid_subsampling`` and nanoflann ``radius_neighbor
 - ``radius_search``: neighbours sorted nearest first, strictly ``d < r``, padded with ``len(supports)`` (the "shadow"
   index KPConv maps to a far-away point / zero feature) and truncated to ``limit``.
 
+``radius_search`` / ``radius_count`` take ``backend="auto" | "scipy" | "numba"``: scipy's cKDTree, or the voxel-grid
+kernel of :mod:`fsi2p.data.neighbors_numba` (optional extra ``fast``; ~3x less CPU for the pyramid). "auto" is numba
+when it imports, else scipy. numba's rows equal ``radius_search_ref`` exactly, ties ordered by index; scipy's equal
+them too except for the order among exactly equidistant neighbours (its tree's), e.g. the two points of a 2-point
+voxel seen from that voxel's mean.
+
 Each fast path has a brute-force ``*_ref`` beside it; tests compare them on random inputs.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.spatial import cKDTree
+
+from fsi2p.errors import FsI2PError
+
+if TYPE_CHECKING:  # the numba module is imported on first use (importing numba costs ~0.3 s)
+    from fsi2p.data.neighbors_numba import SupportGrid
+
+BACKENDS = ("auto", "scipy", "numba")
 
 # cKDTree settings: an unbalanced (sliding-midpoint) tree with 32-point leaves builds ~35% faster and makes the whole
 # pyramid take 5-9% less CPU than scipy's defaults (16, balanced) on indoor-like clouds (benchmarks/pyramid.py);
@@ -89,6 +104,45 @@ def grid_subsample_ref(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return np.array([np.mean(v, axis=0) for _, v in ordered], dtype=np.float32).reshape(-1, 3)
 
 
+def resolve_backend(backend: str) -> str:
+    """``"auto" | "scipy" | "numba"`` -> the backend that runs: "auto" is "numba" when numba imports, else "scipy".
+
+    Raises FsI2PError for an unknown name, or for "numba" when numba is missing.
+    """
+    if backend not in BACKENDS:
+        raise FsI2PError(f"neighbor backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
+    if backend == "scipy":
+        return "scipy"
+    from fsi2p.data import neighbors_numba
+
+    if neighbors_numba.AVAILABLE:
+        return "numba"
+    if backend == "numba":
+        neighbors_numba.require()  # raises, naming the import error
+    return "scipy"
+
+
+def build_grid(supports: np.ndarray, radius: float) -> SupportGrid:
+    """Voxel grid over (Ns, 3) supports for ``backend="numba"`` searches up to ``radius``, to share between them."""
+    from fsi2p.data import neighbors_numba
+
+    return neighbors_numba.build_grid(supports, radius)
+
+
+def _numba_search(q: np.ndarray, s: np.ndarray, radius: float, limit: int, grid: SupportGrid | None,
+                  workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """(Nq, limit) neighbours and (Nq,) counts from the numba kernel (``grid`` built here when not given)."""
+    from fsi2p.data import neighbors_numba
+
+    if not radius > 0:  # nothing is strictly closer than 0 (or NaN)
+        return np.full((len(q), limit), len(s), dtype=np.int64), np.zeros(len(q), dtype=np.int64)
+    if grid is None:
+        grid = neighbors_numba.build_grid(s, radius)
+    elif grid.size != len(s):
+        raise ValueError(f"grid holds {grid.size} supports, got {len(s)}")
+    return neighbors_numba.search(q, grid, radius, limit, workers=workers)
+
+
 def build_tree(supports: np.ndarray) -> cKDTree:
     """KD-tree over (Ns, 3) supports, to share between several :func:`radius_search` calls."""
     return cKDTree(np.asarray(supports, dtype=np.float64).reshape(-1, 3), leafsize=_LEAFSIZE,
@@ -96,22 +150,31 @@ def build_tree(supports: np.ndarray) -> cKDTree:
 
 
 def radius_search(queries: np.ndarray, supports: np.ndarray, radius: float, limit: int, *,
-                  tree: cKDTree | None = None, trim: bool = False, workers: int = -1) -> np.ndarray:
+                  tree: cKDTree | None = None, trim: bool = False, workers: int = -1, backend: str = "auto",
+                  grid: SupportGrid | None = None) -> np.ndarray:
     """Up to ``limit`` neighbours in ``supports`` strictly within ``radius`` of each query, nearest first.
 
     queries: (Nq, 3), supports: (Ns, 3). Returns (Nq, limit) int64, missing slots = Ns (shadow index).
     tree: a :func:`build_tree` of ``supports`` to reuse. trim: cut the columns to the largest neighbour count
     (at most ``limit``), which is the width the reference C++ returns (it pads to the max count, then truncates).
     workers: threads for the query (-1 = all cores; 1 inside many DataLoader worker processes).
-    Rows are exact; among neighbours at equal distance (up to the last bits) the order is the tree's.
+    backend: "auto" | "scipy" | "numba" (see :func:`resolve_backend`). tree is used by scipy only, grid (a
+    :func:`build_grid` of ``supports`` for a radius >= ``radius``) by numba only; each is built when not given.
+    scipy: rows are exact; among neighbours at equal distance (up to the last bits) the order is the tree's.
+    numba: identical to :func:`radius_search_ref`, equal distances ordered by index.
     """
     q = _as_points(queries, "queries")
     s = _as_points(supports, "supports")
     if limit < 1:
         raise ValueError(f"limit must be >= 1, got {limit}")
+    use_numba = resolve_backend(backend) == "numba"
     ns = len(s)
     if len(q) == 0 or ns == 0:
         return np.full((len(q), 0 if trim else limit), ns, dtype=np.int64)
+    if use_numba:
+        idx, counts = _numba_search(q, s, radius, limit, grid, workers)
+        width = min(limit, int(counts.max()))
+        return np.ascontiguousarray(idx[:, :width]) if trim and width < limit else idx
     if tree is None:
         tree = build_tree(s)
     # scipy's bound is strict (d < r) and pads with index Ns: the KPConv shadow convention. k=[1] keeps k=1 2-D.
@@ -125,16 +188,20 @@ def radius_search(queries: np.ndarray, supports: np.ndarray, radius: float, limi
 
 
 def radius_count(queries: np.ndarray, supports: np.ndarray, radius: float, *, tree: cKDTree | None = None,
-                 workers: int = -1) -> np.ndarray:
+                 workers: int = -1, backend: str = "auto", grid: SupportGrid | None = None) -> np.ndarray:
     """(Nq,) int64 number of supports strictly within ``radius`` of each query (no limit, no index arrays).
 
     Used by the neighbour-limit calibration: ~1.7x faster than ``radius_search`` with the 180-wide cap and without
     its (Nq, 180) arrays. scipy's ball query is inclusive, so it is asked for the next float below ``radius``.
+    backend, tree, grid: as :func:`radius_search` (numba counts exactly as :func:`radius_count_ref`).
     """
     q = _as_points(queries, "queries")
     s = _as_points(supports, "supports")
+    use_numba = resolve_backend(backend) == "numba"
     if len(q) == 0 or len(s) == 0:
         return np.zeros(len(q), dtype=np.int64)
+    if use_numba:
+        return _numba_search(q, s, radius, 0, grid, workers)[1]
     if tree is None:
         tree = build_tree(s)
     counts = tree.query_ball_point(q.astype(np.float64, copy=False), np.nextafter(radius, 0.0), return_length=True,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import Any, Callable
 
 from fsi2p.errors import FsI2PError
 
@@ -72,6 +73,20 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("error: interrupted\n")
         return 130
+
+
+def run_subcommand(prog: str, add_arguments: Callable[[argparse.ArgumentParser], None],
+                   run: Callable[..., int], argv: list[str] | None = None, **run_kwargs: Any) -> int:
+    """One sub-command outside ``fsi2p`` (``python -m fsi2p.train``, tests injecting stand-ins via ``run_kwargs``),
+    with the same one-line error reporting as :func:`main`."""
+    parser = _Parser(prog=prog)
+    add_arguments(parser)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return int(run(args, **run_kwargs) or 0)
+    except FsI2PError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
 
 
 if __name__ == "__main__":

@@ -659,13 +659,6 @@ def run(args: argparse.Namespace, *, data: DataSource | None = None,
 def main(argv: list[str] | None = None, *, data: DataSource | None = None,
          model_builder: Callable[[Any], nn.Module] | None = None) -> int:
     """``fsi2p eval`` with injectable data/model (tests run their stand-ins through the real CLI code)."""
-    from fsi2p.cli import _Parser
+    from fsi2p.cli import run_subcommand
 
-    parser = _Parser(prog="fsi2p eval")
-    add_arguments(parser)
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        return run(args, data=data, model_builder=model_builder)
-    except FsI2PError as exc:
-        sys.stderr.write(f"error: {exc}\n")
-        return 2
+    return run_subcommand("fsi2p eval", add_arguments, run, argv, data=data, model_builder=model_builder)

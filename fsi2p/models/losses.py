@@ -5,6 +5,8 @@ Rows are image anchors, columns point anchors. Device follows the inputs.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 from torch.nn import functional as F
@@ -71,15 +73,7 @@ def coarse_loss(
     gt_pcd_idx: Tensor,
     ratio_img: Tensor,
     ratio_pcd: Tensor,
-    *,
-    reference_overlap_bug: bool = False,
-    pos_threshold: float = 0.3,
-    neg_threshold: float = 0.2,
-    pos_margin: float = 0.1,
-    neg_margin: float = 1.4,
-    pos_optimal: float = 0.1,
-    neg_optimal: float = 1.4,
-    log_scale: float = 40.0,
+    **options: Any,
 ) -> Tensor:
     """Coarse (patch) circle loss over all image patches of all levels x all point patches (spec §4).
 
@@ -97,15 +91,14 @@ def coarse_loss(
         pcd_feats_c: (N, d) L2-normalised point patch features.
         gt_img_idx, gt_pcd_idx: (C,) GT patch pairs (image indices with level offsets), unique pairs.
         ratio_img, ratio_pcd: (C,) their bilateral overlaps.
+        options: the keywords of :func:`coarse_loss_from_similarity` (reference_overlap_bug, thresholds,
+            margins, optima, log_scale; defaults are the reference's).
 
     Returns:
         scalar loss.
     """
-    return coarse_loss_from_similarity(
-        img_feats_c @ pcd_feats_c.T, gt_img_idx, gt_pcd_idx, ratio_img, ratio_pcd,
-        reference_overlap_bug=reference_overlap_bug, pos_threshold=pos_threshold, neg_threshold=neg_threshold,
-        pos_margin=pos_margin, neg_margin=neg_margin, pos_optimal=pos_optimal, neg_optimal=neg_optimal,
-        log_scale=log_scale)
+    return coarse_loss_from_similarity(img_feats_c @ pcd_feats_c.T, gt_img_idx, gt_pcd_idx, ratio_img, ratio_pcd,
+                                       **options)
 
 
 def coarse_loss_from_similarity(

@@ -173,16 +173,28 @@ class PairDataset:
 
     def _resize(self, image: np.ndarray, depth: np.ndarray, K: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if self.image_size is None or self.image_size == image.shape[:2]:
-            return image, depth, K
-        h, w = image.shape[:2]
-        new_h, new_w = self.image_size
-        shrink = new_h * new_w < h * w
-        image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        image, resized_depth, K = resize_view(image, depth, K, self.image_size)
+        return image, resized_depth, K  # type: ignore[return-value]
+
+
+def resize_view(image: np.ndarray, depth: np.ndarray | None, K: np.ndarray, size: tuple[int, int] | None
+                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Resize one view to ``size`` = (H, W) (None or equal: returned unchanged), K scaled pixel-centre exactly.
+
+    image: (H0, W0, 3) uint8 (area filter when shrinking, bilinear when enlarging). depth: (H0, W0) metres or None
+    (nearest). Returns (image (H, W, 3), depth (H, W) or None, K (3, 3)). The one resize of the dataset and the API.
+    """
+    if size is None or tuple(size) == image.shape[:2]:
+        return image, depth, K
+    h, w = image.shape[:2]
+    new_h, new_w = int(size[0]), int(size[1])
+    shrink = new_h * new_w < h * w
+    image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    if depth is not None:
         # NEAREST_EXACT samples at pixel centres, matching scale_intrinsics' c' = s (c + 0.5) - 0.5; plain NEAREST is
         # off by half a pixel. Nearest keeps depth edges from blending foreground and background.
         depth = cv2.resize(depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
-        return image, depth, scale_intrinsics(K, new_w / w, new_h / h)
+    return image, depth, scale_intrinsics(K, new_w / w, new_h / h)
 
 
 def augment_pair(cloud: np.ndarray, T: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,587 @@
+"""Register your own image + intrinsics + point cloud: the Python API and ``fsi2p register``.
+
+    from fsi2p.api import Registrator
+    reg = Registrator.from_checkpoint("model.safetensors", device="auto")   # weights + config, never pickle
+    out = reg(image, cloud, K)                  # image (H, W, 3) uint8 RGB, cloud (N, 3) metres, K (3, 3) of image
+    out.transform                               # (4, 4) cloud -> camera (p_cam = R p + t), docs/conventions.md
+    out.pixels, out.points, out.inliers         # (M, 2) (u, v) in YOUR image's resolution, (M, 3), (M,) bool
+    out.score, out.num_inliers, out.timings     # inlier ratio, count, {"preprocess", "model", "pnp", "total"} s
+    results = reg.register_many(pairs)          # one model load for many pairs
+
+``fsi2p register --image IMG --cloud CLOUD --intrinsics K [--depth D --depth-scale 1000] [--checkpoint CKPT]
+[--pnp poselib|opencv] [--gt-pose T.txt] [--out DIR] [--device auto|cpu|cuda] [--seed S]`` prints the pose, the
+inlier count, the score and the timings (and RRE / RTE against ``--gt-pose``) and writes ``pose.txt``,
+``result.json``, ``matches.png`` and ``overlay.png`` into ``--out`` (all at the end, via a hidden folder beside it;
+nothing is left behind on an error). Exit code 0: a pose; 1: the run finished but PnP found no pose; 2: bad input.
+
+What the model sees (the same code as training and ``fsi2p eval``):
+
+- The image is resized to the checkpoint's ``data.image_size`` with K scaled pixel-centre exactly
+  (:func:`fsi2p.data.dataset.resize_view`); when the config has no fixed size, to the input size rounded to the
+  nearest multiple the patch grids need. Returned pixels are mapped back: ``u = (u' + 0.5) / s_x - 0.5``.
+  PnP runs in the model's resolution (its reprojection threshold, ``eval.reprojection_error`` px, is the one the
+  model was evaluated with); the pose does not depend on the resolution.
+- The cloud is used as given (metres, its own frame). Above ``data.test_max_points`` points it is subsampled to that
+  many, deterministically from ``seed``. The neighbour limits are the checkpoint's own, never recalibrated.
+- Depth (metres, 0 = invalid) is optional; with it, image patches without depth are not matched (as the baseline).
+- A grey image is expanded to RGB and an RGB image is converted to grey when the model is grayscale, so both work
+  with either kind of model.
+
+Checks before the model runs. Errors (:class:`FsI2PError`): a cloud with fewer than :data:`MIN_POINTS` points or
+whose coarsest stage keeps fewer than :data:`MIN_COARSE_NODES` nodes, and every malformed array. Warnings (one
+``warning:`` line each on stderr and in ``result.warnings``, never an error; cheap heuristics):
+
+- intrinsics: K's principal point more than a quarter of the image from its centre (K for another resolution);
+- scale: the model was trained on indoor RGB-D clouds in metres, with a pyramid whose first neighbourhood radius is
+  r0 = voxel_size * radius_factor. We warn when the cloud's robust extent (the 1st-99th percentile box diagonal) is
+  outside [4, 2000] voxels (0.1-50 m at the paper's 2.5 cm; a cloud in millimetres or kilometres lands outside), or
+  when the median nearest-neighbour spacing of up to 2000 sampled points exceeds r0 (most points would then have no
+  neighbour in the first KPConv layer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import torch
+from torch import nn
+
+from fsi2p.config import Config
+from fsi2p.data.clouds import check_cloud
+from fsi2p.errors import FsI2PError
+from fsi2p.geometry.camera import validate_intrinsics
+from fsi2p.geometry.pnp import PNP_BACKENDS
+from fsi2p.records import Correspondences, Pair
+
+DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo.safetensors"
+MIN_POINTS = 16  # below this no pyramid is meaningful (and PnP needs >= 4 distinct points)
+MIN_COARSE_NODES = 4  # coarse patches of the cloud; fewer usually means a cloud in the wrong units
+OUTPUT_FILES = ("pose.txt", "result.json", "matches.png", "overlay.png")
+SCALE_EXTENT_VOXELS = (4.0, 2000.0)  # plausible robust extent of a cloud, in voxels
+SCALE_SAMPLES = 2000  # points sampled for the spacing estimate
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Result
+
+
+@dataclass
+class RegistrationResult:
+    """One registration.
+
+    transform: (4, 4) float64 cloud -> camera (``T_cam_from_cloud``; :meth:`camera_pose` is its inverse).
+    correspondences: pixels (M, 2) float64 (u, v) in the INPUT image's resolution, points (M, 3) float64 in the
+    cloud frame, scores (M,) the model's match scores. inliers: (M,) bool PnP inliers. point_indices: (M,) int64
+    rows of the input cloud (-1 when the model does not say). score: inlier ratio num_inliers / M (0 when M = 0).
+    success: PnP found a pose. timings: seconds of "preprocess", "model", "pnp", "total".
+    image_size / model_image_size: (H, W) of the input image and of what the model saw. num_points: cloud points
+    the model saw (after subsampling). warnings: the scale warnings raised for this input.
+    """
+
+    transform: np.ndarray
+    correspondences: Correspondences
+    inliers: np.ndarray
+    score: float
+    num_inliers: int
+    success: bool
+    timings: dict[str, float]
+    point_indices: np.ndarray
+    image_size: tuple[int, int]
+    model_image_size: tuple[int, int]
+    num_points: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def pixels(self) -> np.ndarray:
+        """(M, 2) (u, v) matched pixels in the input image."""
+        return self.correspondences.pixels
+
+    @property
+    def points(self) -> np.ndarray:
+        """(M, 3) matched points in the cloud frame."""
+        return self.correspondences.points
+
+    @property
+    def scores(self) -> np.ndarray:
+        return self.correspondences.scores
+
+    def camera_pose(self) -> np.ndarray:
+        """(4, 4) camera -> cloud (the camera's pose in the cloud frame), the inverse of ``transform``."""
+        from fsi2p.geometry.se3 import inverse
+
+        return inverse(self.transform)
+
+    def to_dict(self, correspondences: bool = True) -> dict[str, Any]:
+        """JSON-ready summary (lists, floats); with the correspondences unless ``correspondences=False``."""
+        out: dict[str, Any] = {
+            "transform": np.asarray(self.transform, dtype=float).tolist(), "success": bool(self.success),
+            "num_correspondences": int(len(self.inliers)), "num_inliers": int(self.num_inliers),
+            "score": float(self.score), "timings": {k: float(v) for k, v in self.timings.items()},
+            "image_size": list(self.image_size), "model_image_size": list(self.model_image_size),
+            "num_points": int(self.num_points), "warnings": list(self.warnings),
+        }
+        if correspondences:
+            out["correspondences"] = {
+                "pixels": np.round(self.pixels, 3).tolist(), "points": np.round(self.points, 6).tolist(),
+                "scores": np.round(self.scores, 6).tolist(), "inliers": self.inliers.astype(bool).tolist(),
+                "point_indices": self.point_indices.astype(int).tolist()}
+        return out
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Input checks
+
+
+def check_image(image: Any, name: str = "image") -> np.ndarray:
+    """(H, W), (H, W, 1) or (H, W, 3) uint8 (or float in [0, 1]) -> (H, W, 3) uint8 RGB; FsI2PError otherwise."""
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)  # grey -> RGB, as fsi2p.data.io.read_image does
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise FsI2PError(f"{name} must be (H, W) grey or (H, W, 3) RGB, got shape {img.shape}")
+    if img.shape[0] < 1 or img.shape[1] < 1:
+        raise FsI2PError(f"{name} is empty (size {img.shape[1]}x{img.shape[0]})")
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img)
+    if img.dtype.kind == "f":
+        if not np.isfinite(img).all() or img.min() < 0.0 or img.max() > 1.0:
+            raise FsI2PError(f"{name}: a float image must hold values in [0, 1]")
+        return np.ascontiguousarray(np.round(img * 255.0).astype(np.uint8))
+    raise FsI2PError(f"{name}: unsupported dtype {img.dtype} (give uint8 RGB)")
+
+
+def check_depth(depth: Any, image_shape: tuple[int, int], name: str = "depth") -> np.ndarray:
+    """(H, W) metres aligned with the image -> float32 with every non-finite / negative value set to 0 (invalid)."""
+    d = np.asarray(depth)
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[:, :, 0]
+    if d.ndim != 2:
+        raise FsI2PError(f"{name} must be a single-channel (H, W) map in metres, got shape {d.shape}")
+    if d.dtype.kind not in "fiu":
+        raise FsI2PError(f"{name}: unsupported dtype {d.dtype}")
+    if d.shape != tuple(image_shape):
+        raise FsI2PError(f"{name} is {d.shape[1]}x{d.shape[0]} (WxH) but the image is "
+                         f"{image_shape[1]}x{image_shape[0]}; they must be aligned pixel for pixel")
+    d = np.asarray(d, dtype=np.float32).copy()
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    if not (d > 0).any():
+        raise FsI2PError(f"{name} has no valid pixel (all 0 / invalid); check the depth scale or leave depth out")
+    return d
+
+
+def cloud_scale_warning(cloud: np.ndarray, voxel_size: float, radius_factor: float, seed: int = 0) -> str | None:
+    """The one-line warning of the scale heuristic (module docstring), or None when the cloud looks plausible.
+
+    cloud: (N, 3) as the model will see it.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(cloud, dtype=np.float64)
+    lo_x, hi_x = SCALE_EXTENT_VOXELS
+    extent = float(np.linalg.norm(np.percentile(pts, 99, axis=0) - np.percentile(pts, 1, axis=0)))
+    problems = []
+    if not lo_x * voxel_size <= extent <= hi_x * voxel_size:
+        problems.append(f"extent {extent:.3g} m (expected {lo_x * voxel_size:.3g}-{hi_x * voxel_size:.3g} m)")
+    if len(pts) >= 2:
+        rng = np.random.default_rng(seed)
+        sample = pts if len(pts) <= SCALE_SAMPLES else pts[rng.choice(len(pts), SCALE_SAMPLES, replace=False)]
+        dist, _ = cKDTree(pts).query(sample, k=2)
+        spacing = float(np.median(dist[:, 1]))
+        r0 = voxel_size * radius_factor
+        if spacing > r0:
+            problems.append(f"median point spacing {spacing:.3g} > the first neighbourhood radius {r0:.3g} m")
+    if not problems:
+        return None
+    return (f"the cloud's scale looks far from the training data ({'; '.join(problems)}, voxel {voxel_size:g} m); "
+            f"is it in metres and dense enough?")
+
+
+def intrinsics_warning(K: np.ndarray, height: int, width: int) -> str | None:
+    """A warning when K's principal point is more than a quarter of the image from its centre: the usual sign of
+    intrinsics given for another resolution (e.g. K of 640x480 with a 320x240 image puts cx on the right edge)."""
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if abs(cx - (width - 1) / 2) <= width / 4 and abs(cy - (height - 1) / 2) <= height / 4:
+        return None
+    return (f"K's principal point ({cx:g}, {cy:g}) is far from the centre of the {width}x{height} image; "
+            f"are the intrinsics for this resolution?")
+
+
+def _grid_multiple(cfg: Config) -> tuple[int, int]:
+    """(mh, mw): image sizes the patch grids of every level divide (and the backbone's stride 8)."""
+    from fsi2p.models.transformer import FeaturePyramid
+
+    sizes = FeaturePyramid.level_sizes(tuple(cfg.model.patches.coarse_size), cfg.model.patches.num_levels)
+    mh = math.lcm(8, *[s[0] for s in sizes])
+    mw = math.lcm(8, *[s[1] for s in sizes])
+    return mh, mw
+
+
+def model_image_size(cfg: Config, height: int, width: int) -> tuple[int, int]:
+    """(H, W) the model sees for an input of (height, width): ``data.image_size``, or the nearest multiple of the
+    patch grids when the config keeps native resolution."""
+    if cfg.data.image_size is not None:
+        return int(cfg.data.image_size[0]), int(cfg.data.image_size[1])
+    mh, mw = _grid_multiple(cfg)
+    return max(mh, int(round(height / mh)) * mh), max(mw, int(round(width / mw)) * mw)
+
+
+def map_pixels_back(pixels: np.ndarray, model_size: tuple[int, int], input_size: tuple[int, int]) -> np.ndarray:
+    """(M, 2) (u, v) pixels of the resized image -> the input image, pixel-centre exact: u = (u' + 0.5) / s - 0.5."""
+    sx = model_size[1] / input_size[1]
+    sy = model_size[0] / input_size[0]
+    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    return np.stack([(px[:, 0] + 0.5) / sx - 0.5, (px[:, 1] + 0.5) / sy - 0.5], axis=1)
+
+
+def subsample_indices(n: int, max_points: int | None, seed: int) -> np.ndarray:
+    """Sorted rows kept of an n-point cloud: all of them, or ``max_points`` drawn without replacement from ``seed``."""
+    if max_points is None or n <= max_points:
+        return np.arange(n, dtype=np.int64)
+    return np.sort(np.random.default_rng(seed).permutation(n)[:max_points]).astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Registrator
+
+
+def _warn(message: str) -> None:
+    sys.stderr.write(f"warning: {message}\n")
+
+
+class Registrator:
+    """A loaded model + the collate of its checkpoint: call it on (image, cloud, K[, depth]).
+
+    model: the network (eval mode, on ``device``). cfg: the checkpoint's config; ``data.neighbor_limits`` must be
+    set. max_points: subsample clouds above this (-1: ``data.test_max_points``; None: never).
+    warn: print scale warnings on stderr (they are in ``result.warnings`` either way).
+    """
+
+    def __init__(self, model: nn.Module, cfg: Config, device: str | torch.device = "cpu", *,
+                 max_points: int | None = -1, warn: bool = True, source: str = "") -> None:
+        from fsi2p.engine.evaluate import resolve_device
+        from fsi2p.engine.train import default_data_source
+
+        d = cfg.data
+        if d.neighbor_limits is None:
+            raise FsI2PError(f"{source or 'config'}: no data.neighbor_limits in the checkpoint's config (they are "
+                             f"calibrated at training time and never recalibrated on your data)")
+        self.cfg = cfg
+        self.device = device if isinstance(device, torch.device) else resolve_device(str(device))
+        self.model = model.to(self.device).eval()
+        self.collate = default_data_source().collate(cfg, d.test_split)  # the evaluator's Collator
+        self.max_points = d.test_max_points if max_points == -1 else max_points
+        self.warn = warn
+        self.source = source
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike | None = None, device: str = "auto", *,
+                        model_builder: Callable[[Any], nn.Module] | None = None, **kwargs: Any) -> "Registrator":
+        """Load a checkpoint (``model.safetensors``, a checkpoint folder or a run folder; None = the shipped demo
+        checkpoint). Weights are safetensors and the config JSON in its metadata: nothing is unpickled.
+        device: "auto" (CUDA when available) | "cpu" | "cuda" | "cuda:N". kwargs go to :class:`Registrator`."""
+        from fsi2p.engine import checkpoint as ckpt
+        from fsi2p.engine.evaluate import find_weights, resolve_device
+        from fsi2p.engine.train import default_model_builder
+
+        weights = find_weights(default_checkpoint() if path is None else path)
+        dev = resolve_device(device)
+        state, cfg = ckpt.load_weights(weights, device="cpu")
+        try:
+            model = (model_builder or default_model_builder)(cfg.model)
+        except (ValueError, TypeError, RuntimeError) as exc:
+            raise FsI2PError(f"{weights}: its config does not build a model ({exc})") from None
+        ckpt.load_model_state(model, state, str(weights))
+        return cls(model, cfg, dev, source=str(weights), **kwargs)
+
+    # ------------------------------------------------------------------------------------------------ one pair
+    def prepare(self, image: Any, cloud: Any, K: Any, depth: Any = None, *, seed: int = 0
+                ) -> tuple[Any, dict[str, Any]]:
+        """Checked inputs -> (Batch for the model, info: kept cloud rows, sizes, model K, warnings)."""
+        from fsi2p.data.dataset import resize_view
+
+        img = check_image(image)
+        K = validate_intrinsics(K, name="K")
+        pts = check_cloud(cloud, "cloud")
+        h, w = img.shape[:2]
+        dep = None if depth is None else check_depth(depth, (h, w))
+        size = model_image_size(self.cfg, h, w)
+        img_m, dep_m, K_m = resize_view(img, dep, K, size)
+        keep = subsample_indices(len(pts), self.max_points, seed)
+        pts = pts[keep]
+        d = self.cfg.data
+        if len(pts) < MIN_POINTS:
+            raise FsI2PError(f"cloud has {len(pts)} points; registration needs at least {MIN_POINTS}")
+        batch = self.collate([Pair(image=img_m, K=K_m, cloud=pts, depth=dep_m)])
+        coarse = len(batch.points[-1])
+        if coarse < MIN_COARSE_NODES:
+            raise FsI2PError(f"cloud: only {coarse} node(s) left at the coarsest of {d.num_stages} stages (voxel "
+                             f"{d.voxel_size * 2 ** (d.num_stages - 1):g} m) of {len(pts)} points; need at least "
+                             f"{MIN_COARSE_NODES}: is the cloud in metres, and large enough?")
+        # after the hard checks, so a refused input gets one error line and no warning
+        warnings = [m for m in (intrinsics_warning(K, h, w), cloud_scale_warning(pts, d.voxel_size, d.radius_factor,
+                                                                                 seed)) if m is not None]
+        if self.warn:
+            for message in warnings:
+                _warn(message)
+        return batch, {"keep": keep, "input_size": (h, w), "model_size": size, "K_model": K_m, "warnings": warnings}
+
+    def __call__(self, image: Any, cloud: Any, K: Any, depth: Any = None, *, pnp: str = "poselib",
+                 seed: int = 0) -> RegistrationResult:
+        """Register one pair.
+
+        image: (H, W, 3) uint8 RGB (or (H, W) grey), any size. cloud: (N, 3) metres, own frame. K: (3, 3) of
+        ``image``. depth: (H, W) metres aligned with ``image`` (0 = invalid) or None. pnp: "poselib" | "opencv".
+        seed: PnP RANSAC seed and the cloud subsampling seed; same inputs + seed give the same result.
+        """
+        from fsi2p.engine.evaluate import _seeded
+        from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, \
+            solve_correspondences
+        from fsi2p.engine.train import derive_seed
+
+        if pnp not in PNP_BACKENDS:
+            raise FsI2PError(f"unknown PnP backend {pnp!r}; choose one of {', '.join(PNP_BACKENDS)}")
+        start = time.perf_counter()
+        batch, info = self.prepare(image, cloud, K, depth, seed=seed)
+        t_pre = time.perf_counter() - start
+        with _seeded(derive_seed(int(seed), 0xA91), self.device):  # a sampling model stays a function of the seed
+            outputs, t_model = run_model(self.model, batch, (*CORRESPONDENCE_OUTPUTS, "corr_point_indices"))
+        corr = select_correspondences(outputs, None, cloud=batch.points[0])
+        if "corr_point_indices" in outputs:
+            rows = info["keep"][np.asarray(outputs["corr_point_indices"], dtype=np.int64).reshape(-1)]
+        else:
+            rows = np.full(len(corr), -1, dtype=np.int64)
+        n_top = self.cfg.eval.num_correspondences
+        if n_top is not None:  # top-N by score, stable, exactly as select_correspondences orders them
+            order = np.argsort(-corr.scores, kind="stable")[: int(n_top)]
+            corr = Correspondences(corr.pixels[order], corr.points[order], corr.scores[order])
+            rows = rows[order]
+        e = self.cfg.eval
+        reg = solve_correspondences(corr, info["K_model"], pnp_backend=pnp, iterations=e.pnp_iterations,
+                                    reprojection_error=e.reprojection_error, confidence=e.confidence, seed=seed)
+        pixels = map_pixels_back(corr.pixels, info["model_size"], info["input_size"])
+        timings = {"preprocess": t_pre, "model": t_model, "pnp": float(reg.timings.get("pnp", math.nan)),
+                   "total": time.perf_counter() - start}
+        return RegistrationResult(
+            transform=np.asarray(reg.transform, dtype=np.float64), inliers=np.asarray(reg.inliers, dtype=bool),
+            correspondences=Correspondences(pixels=pixels, points=corr.points, scores=corr.scores),
+            score=float(reg.num_inliers / len(corr)) if len(corr) else 0.0, num_inliers=reg.num_inliers,
+            success=bool(reg.success), timings=timings, point_indices=rows, image_size=info["input_size"],
+            model_image_size=tuple(info["model_size"]), num_points=len(info["keep"]), warnings=info["warnings"])
+
+    register = __call__
+
+    def register_many(self, pairs: Iterable[Any], *, pnp: str = "poselib", seed: int = 0,
+                      progress: bool | None = None) -> list[RegistrationResult]:
+        """Register each pair with the loaded model. A pair is a :class:`fsi2p.records.Pair`, a dict with keys
+        image, cloud, K (and depth), or a tuple (image, cloud, K[, depth]). Every pair uses ``seed``, so the results
+        equal separate calls. progress: tqdm bar (None = when stderr is a terminal)."""
+        from tqdm import tqdm
+
+        items = list(pairs)
+        show = sys.stderr.isatty() if progress is None else progress
+        return [self(*_unpack(p), pnp=pnp, seed=seed)
+                for p in tqdm(items, desc="register", unit="pair", disable=not show, leave=False)]
+
+
+def _unpack(pair: Any) -> tuple[Any, Any, Any, Any]:
+    if isinstance(pair, Pair):
+        return pair.image, pair.cloud, pair.K, pair.depth
+    if isinstance(pair, dict):
+        missing = [k for k in ("image", "cloud", "K") if k not in pair]
+        if missing:
+            raise FsI2PError(f"register_many: a pair dict lacks {', '.join(missing)}")
+        return pair["image"], pair["cloud"], pair["K"], pair.get("depth")
+    if isinstance(pair, (tuple, list)) and len(pair) in (3, 4):
+        return (*pair, None)[:4]  # type: ignore[return-value]
+    raise FsI2PError(f"register_many: a pair must be a Pair, a dict or (image, cloud, K[, depth]); "
+                     f"got {type(pair).__name__}")
+
+
+def default_checkpoint() -> Path:
+    """The shipped demo checkpoint, or FsI2PError when this install has none."""
+    if DEMO_CHECKPOINT.is_file():
+        return DEMO_CHECKPOINT
+    raise FsI2PError(f"no checkpoint given and no shipped checkpoint found ({DEMO_CHECKPOINT}); "
+                     f"pass --checkpoint PATH")
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Figures and output folder
+
+
+def projected_points(points: np.ndarray, T: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(M, 3) cloud points -> (M, 2) (u, v) through T (cloud -> camera) and K; NaN for points behind the camera."""
+    from fsi2p.geometry.camera import project
+
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    cam = pts @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    uv = project(cam, K)
+    uv[cam[:, 2] <= 1e-6] = np.nan
+    return uv
+
+
+def figures(image: np.ndarray, cloud: np.ndarray, K: np.ndarray, result: RegistrationResult,
+            T_gt: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """{"matches.png": ..., "overlay.png": ...} (H, W, 3) uint8 RGB at the input image's size."""
+    from fsi2p.viz import draw_matches, draw_overlay
+
+    img = check_image(image)
+    proj = None if T_gt is None else projected_points(result.points, T_gt, K)
+    return {"matches.png": draw_matches(img, result.pixels, proj, result.inliers),
+            "overlay.png": draw_overlay(img, cloud, result.transform, K, label="est. pose")}
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output_folder(out: Path) -> None:
+    """FsI2PError unless ``out`` can be created (or replaced) by this user; nothing is created."""
+    if out.exists() and not out.is_dir():
+        raise FsI2PError(f"--out {out}: exists and is not a folder")
+    base = _nearest_existing(out.parent)
+    if not base.is_dir():
+        raise FsI2PError(f"--out {out}: {base} is not a folder")
+    if not os.access(base, os.W_OK | os.X_OK) or (out.is_dir() and not os.access(out, os.W_OK | os.X_OK)):
+        raise FsI2PError(f"--out {out}: {out if out.is_dir() else base} is not writable")
+
+
+def write_outputs(out: Path, files: dict[str, bytes]) -> None:
+    """Write ``files`` (name -> bytes) into ``out`` all at once: a hidden folder beside it, renamed at the end.
+
+    An existing ``out`` keeps its other files; ours are replaced one rename each. On any error nothing new stays.
+    """
+    created: list[Path] = []  # parent folders this call makes, deepest first
+    p = out.parent
+    while not p.exists():
+        created.append(p)
+        p = p.parent
+    staging = out.parent / f".{out.name}.register-tmp-{os.getpid()}"
+    done = False
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir()
+        for name, data in files.items():
+            (staging / name).write_bytes(data)
+        if out.is_dir():
+            for name in files:
+                os.replace(staging / name, out / name)
+        else:
+            os.replace(staging, out)
+        done = True
+    except OSError as exc:
+        raise FsI2PError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        if not done and created:
+            shutil.rmtree(created[-1], ignore_errors=True)
+
+
+def json_text(obj: Any) -> str:
+    """Indented JSON with every innermost list of numbers / booleans on one line (matrix rows, pixel pairs)."""
+    import re
+
+    text = json.dumps(obj, indent=1)
+    flat = re.compile(r"\[\s+((?:-?[0-9.eE+-]+|true|false|null|NaN|-?Infinity)(?:,\s+(?:-?[0-9.eE+-]+|true|false|null"
+                      r"|NaN|-?Infinity))*)\s+\]")
+    return flat.sub(lambda m: "[" + re.sub(r",\s+", ", ", m.group(1)) + "]", text) + "\n"
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise FsI2PError("could not encode a PNG figure")
+    return buf.tobytes()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--image", required=True, help="colour or grey image (PNG / JPG)")
+    parser.add_argument("--cloud", required=True, help="point cloud in metres: .ply, .pcd, .npy, .xyz, .txt, .csv")
+    parser.add_argument("--intrinsics", required=True,
+                        help="3x3 K of the image: text (9 numbers) or JSON with fx, fy, cx, cy (or K)")
+    parser.add_argument("--depth", default=None, help="optional depth PNG aligned with the image (16-bit)")
+    parser.add_argument("--depth-scale", type=float, default=1000.0,
+                        help="depth PNG units per metre (default 1000: millimetres)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="model.safetensors, checkpoint folder or run folder (default: the shipped demo model)")
+    parser.add_argument("--pnp", choices=PNP_BACKENDS, default="poselib", help="PnP-RANSAC backend")
+    parser.add_argument("--gt-pose", default=None, help="4x4 cloud -> camera ground truth: also print RRE / RTE")
+    parser.add_argument("--out", default="out/register", help="output folder (default out/register)")
+    parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
+    parser.add_argument("--seed", type=int, default=0, help="RANSAC / subsampling seed")
+
+
+def run(args: argparse.Namespace) -> int:
+    from fsi2p.data.clouds import read_cloud
+    from fsi2p.data.io import read_depth, read_image, read_intrinsics, read_pose
+    from fsi2p.geometry import metrics as M
+
+    out = Path(os.path.abspath(args.out))
+    check_output_folder(out)
+    if not (args.depth_scale > 0 and math.isfinite(args.depth_scale)):
+        raise FsI2PError(f"--depth-scale must be > 0, got {args.depth_scale}")
+    checkpoint = args.checkpoint if args.checkpoint is not None else default_checkpoint()
+    image = read_image(args.image)
+    K = read_intrinsics(args.intrinsics)
+    cloud = read_cloud(args.cloud)
+    if len(cloud) < MIN_POINTS:  # the API says the same without the file name
+        raise FsI2PError(f"{args.cloud}: {len(cloud)} points; registration needs at least {MIN_POINTS}")
+    depth = None
+    if args.depth is not None:
+        depth = read_depth(args.depth, depth_scale=args.depth_scale)
+        depth = check_depth(depth, image.shape[:2], name=str(args.depth))
+    T_gt = read_pose(args.gt_pose) if args.gt_pose is not None else None
+
+    reg = Registrator.from_checkpoint(checkpoint, device=args.device)
+    result = reg(image, cloud, K, depth, pnp=args.pnp, seed=args.seed)
+    payload = result.to_dict()
+    payload.update(inputs={"image": str(args.image), "cloud": str(args.cloud), "intrinsics": str(args.intrinsics),
+                           "depth": args.depth, "depth_scale": args.depth_scale, "gt_pose": args.gt_pose},
+                   K=K.tolist(), checkpoint=str(checkpoint), config=reg.cfg.name, device=str(reg.device),
+                   pnp=args.pnp, seed=args.seed)
+    lines = ["pose (cloud -> camera, p_cam = R p + t):"]
+    lines += ["  " + " ".join(f"{x: .6f}" for x in row) for row in result.transform]
+    n = len(result.inliers)
+    lines.append(f"inliers: {result.num_inliers} / {n} correspondences, confidence score {result.score:.3f}"
+                 + ("" if result.success else " (PnP found no pose)"))
+    t = result.timings
+    lines.append(f"timings: preprocess {t['preprocess']:.3f} s, model {t['model']:.3f} s, pnp {t['pnp']:.3f} s, "
+                 f"total {t['total']:.3f} s ({reg.device})")
+    if T_gt is not None:
+        rre = M.relative_rotation_error(result.transform[:3, :3], T_gt[:3, :3])
+        rte = M.relative_translation_error(result.transform[:3, 3], T_gt[:3, 3])
+        payload["gt"] = {"transform": T_gt.tolist(), "rre_deg": rre, "rte_m": rte}
+        lines.append(f"vs --gt-pose: RRE {rre:.3f} deg, RTE {rte:.4f} m")
+    figs = figures(image, cloud, K, result, T_gt)
+    pose_text = "\n".join(" ".join(f"{x:.9g}" for x in row) for row in result.transform) + "\n"
+    files = {"pose.txt": pose_text.encode(), "result.json": json_text(payload).encode()}
+    files.update({name: _png(rgb) for name, rgb in figs.items()})
+    write_outputs(out, files)
+    print("\n".join(lines))
+    print(f"wrote {', '.join(OUTPUT_FILES)} to {out}")
+    if not result.success:
+        _warn(f"registration failed: {n} correspondences, PnP found no pose (exit code 1)")
+        return 1
+    return 0

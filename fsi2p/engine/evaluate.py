@@ -18,6 +18,12 @@
   eval.rmse_threshold] over the stage-0 cloud fed to the model; RRE/RTE. Mdpt = median of the pair's valid depth.
   Coarse PIR when the model also returns the GT patch matches (``gt_coarse_img_idx``, ``gt_coarse_pcd_idx``: every
   pair with bilateral overlap > 0).
+- FS-I2P reports (the rebuttal's depth table, the paper's appendix A): ``summary.depths`` = the distribution of the
+  interaction depth chosen per level over the pairs (counts, percent, mean; null for a model without
+  ``level_depths``, e.g. the baseline); ``summary.mmd`` = mean / median over pairs of the RBF MMD between the valid
+  image and the valid point coarse patch features (``img_feats_c`` / ``pcd_feats_c`` under ``patches.node_masks`` /
+  ``pcd_node_masks``; at most :data:`MMD_MAX_SAMPLES` of each, drawn with a per-pair seeded generator; fixed
+  bandwidths :data:`MMD_BANDWIDTHS`), computed for every model that returns coarse features, the baseline included.
 - Output, all appearing at the end (staged in a hidden folder beside OUT, then renamed in)::
 
       OUT/metrics.json  OUT/metrics.md     scene-balanced Table-1 summary of seed S (+ repeats, PIR, timings, pairs)
@@ -58,6 +64,7 @@ from fsi2p.errors import FsI2PError
 from fsi2p.geometry import metrics as M
 from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.geometry.report import default_settings, write_report
+from fsi2p.models.analysis import DepthDistribution, depth_distribution, mmd
 from fsi2p.records import Correspondences, Registration
 
 OVERRIDABLE_SECTIONS = ("eval", "data")
@@ -66,6 +73,12 @@ FROZEN_KEYS = ("data.neighbor_limits", "data.num_stages", "data.voxel_size", "da
 PAIRS_DIR = "pairs"
 KEPT_OUTPUTS = ("coarse_img_idx", "coarse_pcd_idx", "level_depths")  # also stored in the per-pair npz
 GT_COARSE_OUTPUTS = ("gt_coarse_img_idx", "gt_coarse_pcd_idx")  # optional: enables the coarse PIR
+MMD_OUTPUT = "coarse_mmd"  # added by the post-forward hook: the pair's image/point coarse-feature MMD
+# The features are L2-normalised (distances in [0, 2]), so one fixed bandwidth set suits every model and keeps the
+# numbers comparable across pairs and models (the median heuristic of analysis.mmd would change the kernel per pair).
+MMD_KERNEL = "rbf"
+MMD_BANDWIDTHS = (0.5, 1.0, 2.0)
+MMD_MAX_SAMPLES = 512  # per side and pair: 512 x 512 kernel matrices keep the MMD cheap next to the forward pass
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -259,6 +272,65 @@ def _ground_truth_patches(model: nn.Module, batch: Any, outputs: dict[str, Any])
     return {"gt_coarse_img_idx": gt[0], "gt_coarse_pcd_idx": gt[1]}
 
 
+def subsample_rows(x: torch.Tensor, max_rows: int, generator: torch.Generator) -> torch.Tensor:
+    """At most ``max_rows`` rows of (n, d) ``x``, uniformly without replacement (all rows, in order, when n <= max).
+
+    ``generator`` is a CPU generator (the draw does not depend on the device); the rows stay on x's device.
+    """
+    if x.shape[0] <= max_rows:
+        return x
+    idx = torch.randperm(x.shape[0], generator=generator)[:max_rows]
+    return x[idx.to(x.device)]
+
+
+def valid_coarse_features(outputs: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """(valid image patch features (M', d), valid point patch features (N', d)), or None without coarse features.
+
+    Image rows are kept where ``patches.node_masks`` (M,) is true, point rows where ``pcd_node_masks`` (N,) is;
+    a missing mask keeps every row. Accepts tensors (on any device) or arrays.
+    """
+    if outputs.get("img_feats_c") is None or outputs.get("pcd_feats_c") is None:
+        return None
+    img, pcd = torch.as_tensor(outputs["img_feats_c"]), torch.as_tensor(outputs["pcd_feats_c"])
+    img_mask = getattr(outputs.get("patches"), "node_masks", None)
+    pcd_mask = outputs.get("pcd_node_masks")
+    for name, feats, mask in (("patches.node_masks", img, img_mask), ("pcd_node_masks", pcd, pcd_mask)):
+        if mask is not None and tuple(torch.as_tensor(mask).shape) != tuple(feats.shape[:1]):
+            raise ValueError(f"{name} has shape {tuple(torch.as_tensor(mask).shape)}, features {tuple(feats.shape)}")
+    if img_mask is not None:
+        img = img[torch.as_tensor(img_mask, device=img.device).bool()]
+    if pcd_mask is not None:
+        pcd = pcd[torch.as_tensor(pcd_mask, device=pcd.device).bool()]
+    return img, pcd
+
+
+def coarse_feature_mmd(outputs: dict[str, Any], seed: int, *, max_samples: int = MMD_MAX_SAMPLES,
+                       kernel: str = MMD_KERNEL, bandwidths: tuple[float, ...] | None = MMD_BANDWIDTHS
+                       ) -> float | None:
+    """:func:`fsi2p.models.analysis.mmd` between the valid image and point coarse features of one pair.
+
+    Each side is subsampled to at most ``max_samples`` rows with a CPU generator seeded with ``seed`` (image draw
+    first, then point draw). None without coarse features, NaN when a side has no valid patch.
+    """
+    feats = valid_coarse_features(outputs)
+    if feats is None:
+        return None
+    img, pcd = feats
+    if img.shape[0] == 0 or pcd.shape[0] == 0:
+        return math.nan
+    g = torch.Generator()
+    g.manual_seed(int(seed))
+    img, pcd = subsample_rows(img, max_samples, g), subsample_rows(pcd, max_samples, g)
+    return float(mmd(img, pcd, kernel=kernel, bandwidths=bandwidths))
+
+
+def _after_forward(model: nn.Module, mmd_seed: int, batch: Any, outputs: dict[str, Any]) -> dict[str, Any]:
+    """run_model's post hook: GT patches (when the model can give them) and the coarse-feature MMD, on the device."""
+    extra = _ground_truth_patches(model, batch, outputs) if hasattr(model, "ground_truth_patches") else {}
+    extra[MMD_OUTPUT] = coarse_feature_mmd(outputs, mmd_seed)
+    return extra
+
+
 @dataclass
 class PairOutcome:
     """One pair's evaluation: metrics of each PnP repeat (repeat 0 = seed S) and what the npz stores."""
@@ -276,6 +348,8 @@ class PairOutcome:
     pir: float | None = None
     t_model: float = 0.0
     arrays: dict[str, np.ndarray] = field(default_factory=dict)  # optional model outputs kept for visualisation
+    level_depths: list[int] | None = None  # interaction depth per level (FS-I2P); None without an interaction
+    mmd: float | None = None  # image/point coarse-feature MMD; None without coarse features
 
 
 def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Config, *, index: int = 0
@@ -293,9 +367,9 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
     depth = batch.depth.detach().cpu().numpy().reshape(batch.depth.shape[-2:])
     eval_points = batch.points[0].detach().cpu().numpy()
 
+    # the MMD subsample seed depends on the config's seed and the pair only (like the data and model RNGs)
     outputs, t_model = run_model(model, batch, (*CORRESPONDENCE_OUTPUTS, *KEPT_OUTPUTS, *GT_COARSE_OUTPUTS),
-                                 post=functools.partial(_ground_truth_patches, model)
-                                 if hasattr(model, "ground_truth_patches") else None)
+                                 post=functools.partial(_after_forward, model, derive_seed(cfg.train.seed, 8, index)))
     corr = select_correspondences(outputs, e.num_correspondences, cloud=eval_points)
     cam = camera_points_at(corr.pixels, depth, K, cfg.data.depth_limit)
     mdpt = median_valid_depth(depth, cfg.data.depth_limit)
@@ -310,10 +384,14 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
                                        median_depth=mdpt, ir_threshold=e.inlier_radius,
                                        rr_threshold=e.rmse_threshold))
     kept = {k: np.asarray(outputs[k]) for k in KEPT_OUTPUTS if outputs.get(k) is not None}
+    depths = outputs.get("level_depths")
+    mmd_value = outputs.get(MMD_OUTPUT)
     return PairOutcome(scene=scene, image_id=str(batch.meta.get("image_id", "")),
                        cloud_id=str(batch.meta.get("cloud_id", "")), index=index, metrics=results,
                        registrations=regs, corr=corr, camera_points=cam, T_gt=T_gt, K=K,
-                       pir=coarse_precision(outputs), t_model=t_model, arrays=kept)
+                       pir=coarse_precision(outputs), t_model=t_model, arrays=kept,
+                       level_depths=None if depths is None else [int(d) for d in np.asarray(depths).reshape(-1)],
+                       mmd=None if mmd_value is None else float(mmd_value))
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -359,6 +437,63 @@ def pir_statistics(outcomes: list[PairOutcome], order: list[str]) -> dict[str, A
             "pair_average": float(np.mean([o.pir for o in outcomes]))}
 
 
+def depth_statistics(outcomes: list[PairOutcome], l_max: int = 0) -> dict[str, Any] | None:
+    """Distribution of the interaction depth chosen per level, pooled over the pairs that report ``level_depths``
+    (the rebuttal's table); None when no pair does (no interaction, e.g. the baseline).
+
+    Columns are depths 0 .. max(l_max, largest depth seen). Returns {"num_pairs", "l_max", "levels": [{"level"
+    (1 = finest), "counts" (l_max + 1,), "percent" (l_max + 1,), "mean"}]}.
+    """
+    records = [o.level_depths for o in outcomes if o.level_depths is not None]
+    if not records:
+        return None
+    width = max(int(l_max), max((max(r, default=0) for r in records), default=0))
+    table = depth_distribution(records, l_max=width)
+    levels = [{"level": k + 1, "counts": table.counts[k].tolist(), "percent": table.percent[k].tolist(),
+               "mean": float(table.mean[k])} for k in range(table.counts.shape[0])]
+    return {"num_pairs": len(records), "l_max": width, "levels": levels}
+
+
+def mmd_statistics(outcomes: list[PairOutcome]) -> dict[str, Any] | None:
+    """Mean / median over pairs of the coarse-feature MMD (pairs with a finite value), with the kernel used;
+    None when no pair has coarse features."""
+    values = [o.mmd for o in outcomes if o.mmd is not None]
+    if not values:
+        return None
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return {"mean": float(v.mean()) if v.size else math.nan, "median": float(np.median(v)) if v.size else math.nan,
+            "num_pairs": int(v.size), "num_missing": len(values) - int(v.size), "kernel": MMD_KERNEL,
+            "bandwidths": list(MMD_BANDWIDTHS), "squared": False, "max_samples": MMD_MAX_SAMPLES,
+            "features": "img_feats_c[patches.node_masks] vs pcd_feats_c[pcd_node_masks]"}
+
+
+def depth_markdown(depths: dict[str, Any] | None) -> list[str]:
+    """The depth section of metrics.md (the table of :meth:`fsi2p.models.analysis.DepthDistribution.to_markdown`)."""
+    lines = ["", "## Interaction depths", ""]
+    if depths is None:
+        return lines + ["No interaction: the model reports no level_depths (e.g. the 2D3D-MATR baseline)."]
+    levels = depths["levels"]
+    table = DepthDistribution(torch.tensor([lv["counts"] for lv in levels], dtype=torch.long),
+                              torch.tensor([lv["percent"] for lv in levels], dtype=torch.float64),
+                              torch.tensor([lv["mean"] for lv in levels], dtype=torch.float64))
+    return lines + [f"% of the {depths['num_pairs']} pair(s) running each number of MLayers per level "
+                    "(level 1 = finest, 24x32 at full size); the mean depth in brackets.", "", table.to_markdown()]
+
+
+def mmd_markdown(stats: dict[str, Any] | None) -> list[str]:
+    """The MMD line of metrics.md."""
+    lines = ["", "## Image-point feature gap (MMD)", ""]
+    if stats is None:
+        return lines + ["No coarse features (img_feats_c / pcd_feats_c) in the model outputs."]
+    sigmas = ", ".join(f"{b:g}" for b in stats["bandwidths"])
+    missing = f"; {stats['num_missing']} pair(s) without a valid patch on one side" if stats["num_missing"] else ""
+    return lines + [f"MMD between the valid image and point coarse patch features ({stats['kernel']} kernel, "
+                    f"σ = {sigmas}; at most {stats['max_samples']} patches of each side per pair): mean "
+                    f"{_fmt(stats['mean'], 1.0, 4)}, median {_fmt(stats['median'], 1.0, 4)} over "
+                    f"{stats['num_pairs']} pair(s){missing}."]
+
+
 def _fmt(value: Any, scale: float, decimals: int) -> str:
     if value is None or not math.isfinite(float(value)):
         return "-"
@@ -366,7 +501,8 @@ def _fmt(value: Any, scale: float, decimals: int) -> str:
 
 
 def extra_markdown(summary: dict[str, Any]) -> str:
-    """The sections :func:`fsi2p.geometry.report.render_markdown` does not know: PnP repeats, coarse PIR."""
+    """The sections :func:`fsi2p.geometry.report.render_markdown` does not know: PnP repeats, coarse PIR,
+    interaction depths, MMD."""
     order = summary["scene_order"]
     lines: list[str] = []
     rep = summary["repeats"]
@@ -390,6 +526,10 @@ def extra_markdown(summary: dict[str, Any]) -> str:
         lines.append("|" + "|".join(["---"] + ["---:"] * (len(order) + 1)) + "|")
         lines.append("| PIR (%) | " + " | ".join([_fmt(pir["scenes"][s], 100.0, 1) for s in order]
                                                 + [_fmt(pir["mean"], 100.0, 1)]) + " |")
+    if "depths" in summary:
+        lines += depth_markdown(summary["depths"])
+    if "mmd" in summary:
+        lines += mmd_markdown(summary["mmd"])
     t = summary.get("timings") or {}
     if t:
         lines += ["", "## Timings (mean per pair)", "",
@@ -405,6 +545,10 @@ def pair_record(o: PairOutcome, file: str) -> dict[str, Any]:
              rr_repeats=[float(x["rr"]) for x in o.metrics], num_inliers=o.registrations[0].num_inliers)
     if o.pir is not None:
         m["pir"] = o.pir
+    if o.level_depths is not None:
+        m["level_depths"] = list(o.level_depths)
+    if o.mmd is not None:
+        m["mmd"] = o.mmd
     return m
 
 
@@ -595,6 +739,8 @@ def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: s
         summary = M.aggregate([o.metrics[0] for o in outcomes])
         summary["repeats"] = repeat_statistics(outcomes, seeds)
         summary["coarse_pir"] = pir_statistics(outcomes, summary["scene_order"])
+        summary["depths"] = depth_statistics(outcomes, cfg.model.policy.l_max)
+        summary["mmd"] = mmd_statistics(outcomes)
         pnp_times = [r.timings.get("pnp", math.nan) for o in outcomes for r in o.registrations]
         summary["timings"] = {"device": str(dev), "model_s_mean": _finite_mean([o.t_model for o in outcomes]),
                               "pnp_s_mean": _finite_mean(pnp_times), "elapsed_s": time.perf_counter() - t_start}

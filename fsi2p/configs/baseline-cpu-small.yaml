@@ -1,6 +1,6 @@
 # The baseline at a size that trains on a 2-core CPU: 192x256 images (1/8 map = the 24x32 coarse grid, so image
 # patches cover the same view angles as at 480x640), the paper's 2.5 cm voxel pyramid on an 8000-point random
-# subset, quarter widths, and a 10x learning rate (short CPU budgets). Same code path and losses as the paper.
+# subset, quarter widths. Same code path and losses as the paper.
 inherit: baseline-7scenes
 name: baseline-cpu-small
 data:
@@ -24,6 +24,6 @@ model:
     point_limit: 64
 train:
   epochs: 12
-  lr: 1.0e-3
+  lr: 1.0e-4                # the reference's; 1e-3 learned more slowly per step (docs/results.md)
   log_every: 10
   max_val_pairs: 24

@@ -369,3 +369,17 @@ def test_cli_bad_inputs_exit_2_with_one_line(toy, tmp_path, capsys, case) -> Non
     else:
         assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, monkeypatch) -> None:
+    """A failed RANSAC returns the identity; pairs whose cloud is in that camera's own frame (GT = identity) must
+    still count as failures, or a model that matches nothing would score RR > 0."""
+    from fsi2p.engine import evaluate as ev
+    from fsi2p.records import Registration
+
+    def failed(corr, K, **kwargs):
+        return Registration(np.eye(4), np.zeros(len(corr), dtype=bool), 0.0, success=False)
+
+    monkeypatch.setattr(ev, "solve_correspondences", failed)
+    s = run_eval(toy, tmp_path / "out", "gt", "--max-pairs", "8")["summary"]
+    assert s["mean"]["rr"] == 0.0

@@ -380,7 +380,10 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
                                     reprojection_error=e.reprojection_error, confidence=e.confidence,
                                     seed=e.seed + r)
         regs.append(reg)
-        results.append(M.evaluate_pair(T_gt, reg.transform, corr.points, cam, eval_points, scene=scene,
+        # A failed RANSAC returns no pose (the reference would score OpenCV's zero rvec/tvec, i.e. the identity,
+        # which is exactly right for a pair whose cloud is expressed in that camera's frame).
+        T_est = reg.transform if reg.success else None
+        results.append(M.evaluate_pair(T_gt, T_est, corr.points, cam, eval_points, scene=scene,
                                        median_depth=mdpt, ir_threshold=e.inlier_radius,
                                        rr_threshold=e.rmse_threshold))
     kept = {k: np.asarray(outputs[k]) for k in KEPT_OUTPUTS if outputs.get(k) is not None}

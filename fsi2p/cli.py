@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("fsi2p.engine.train", "train a model (single process, or under torchrun for DDP)"),
     "eval": ("fsi2p.engine.evaluate", "evaluate a checkpoint with the 2D3D-MATR protocol"),
     "register": ("fsi2p.api", "register your own image + intrinsics + point cloud"),
-    "demo": ("fsi2p.demo", "run the shipped checkpoint on synthetic pairs, no download needed"),
+    "demo": ("fsi2p.demo", "synthetic rooms -> prepared pairs -> ground-truth check, no download needed"),
 }
 
 

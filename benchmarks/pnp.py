@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from _machine import cpu_name
 from fsi2p.geometry import se3
 from fsi2p.geometry.camera import intrinsics
 from fsi2p.geometry.metrics import relative_rotation_error, relative_translation_error
@@ -87,17 +88,6 @@ def run_level(outlier_ratio: float, args: argparse.Namespace, rng: np.random.Gen
         }
     out["poselib_speedup"] = out["opencv"]["median_time_s"] / out["poselib"]["median_time_s"]
     return out
-
-
-def cpu_name() -> str:
-    """CPU model from /proc/cpuinfo where available (platform.processor() is often empty on Linux)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _deg(x: float | None) -> str:

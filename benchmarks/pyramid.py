@@ -43,6 +43,7 @@ import numpy as np
 import scipy
 import torch
 
+from _machine import cpu_name
 from fsi2p.data import neighbors
 from fsi2p.data.collate import (CollateConfig, build_pyramid, calibrate_neighbor_limits, collate, pyramid_points)
 from fsi2p.data.correspondences import gt_correspondences
@@ -313,16 +314,6 @@ def to_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[10000, 30000, 100000])
@@ -340,7 +331,7 @@ def main() -> None:
         numba_version = numba.__version__
     except ImportError:
         numba_version = "missing"
-    env = {"machine": _cpu_model(), "cpus": os.cpu_count(),
+    env = {"machine": cpu_name(), "cpus": os.cpu_count(),
            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
            "numba": numba_version, "torch": torch.__version__, "default_backend": default,
            "load_before": list(os.getloadavg())}

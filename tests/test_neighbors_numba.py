@@ -16,6 +16,7 @@ from fsi2p.data.neighbors import (build_grid, radius_count, radius_count_ref, ra
                                   resolve_backend)
 from fsi2p.errors import FsI2PError
 from fsi2p.records import Pair
+from test_collate import room
 
 needs_numba = pytest.mark.skipif(not neighbors_numba.AVAILABLE, reason="numba is not installed")
 
@@ -140,17 +141,6 @@ def test_grid_reuse_threads_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
     np.testing.assert_array_equal(radius_search(q, s, 0.15, 20, backend="numba", workers=3), one)
     np.testing.assert_array_equal(radius_count(q, s, 0.15, backend="numba", workers=3), radius_count_ref(q, s, 0.15))
     np.testing.assert_array_equal(one, radius_search_ref(q, s, 0.15, 20))
-
-
-def room(n: int, seed: int) -> np.ndarray:
-    """n random points on three orthogonal 1 m planes with 2 mm noise."""
-    rng = np.random.default_rng(seed)
-    m = n // 3
-    u = rng.random((n, 2))
-    z = np.zeros(n)
-    pts = np.concatenate([np.c_[u[:m, 0], u[:m, 1], z[:m]], np.c_[u[m:2 * m, 0], z[m:2 * m], u[m:2 * m, 1]],
-                          np.c_[z[2 * m:], u[2 * m:, 0], u[2 * m:, 1]]])
-    return (pts + rng.normal(0, 0.002, pts.shape)).astype(np.float32)
 
 
 def tie_canonical(idx: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -122,7 +122,21 @@ class SSMCore(nn.Module):
         return out.reshape(b, K, E, L)
 
 
-class MambaBlock(nn.Module):
+class _ScanBackend:
+    """``backend`` of a block = the selective-scan backend of its ``self.core`` (:class:`SSMCore`)."""
+
+    core: "SSMCore"
+
+    @property
+    def backend(self) -> str:
+        return self.core.backend
+
+    @backend.setter
+    def backend(self, name: str) -> None:
+        self.core.backend = name
+
+
+class MambaBlock(_ScanBackend, nn.Module):
     """Mamba-1 mixer, (B, L, C) → (B, L, C); causal (output t depends on inputs ≤ t only).
 
     E = expand·C, R = ceil(C/16) for ``dt_rank="auto"``. Parameters: in_proj (2E, C), conv1d depthwise (E, 1,
@@ -157,14 +171,6 @@ class MambaBlock(nn.Module):
         )
         self.out_norm = nn.LayerNorm(E) if out_norm else None
         self.out_proj = nn.Linear(E, d_model, bias=bias)
-
-    @property
-    def backend(self) -> str:
-        return self.core.backend
-
-    @backend.setter
-    def backend(self, name: str) -> None:
-        self.core.backend = name
 
     def forward(
         self, x: Tensor, h0: Tensor | None = None, return_last_state: bool = False
@@ -222,7 +228,7 @@ def cross_merge(ys: Tensor, H: int, W: int) -> Tensor:
     raise ValueError(f"cross_merge: K must be 1, 2 or 4, got {K}")
 
 
-class SS2D(nn.Module):
+class SS2D(_ScanBackend, nn.Module):
     """VMamba 2-D selective scan, (B, H, W, C) → (B, H, W, C).
 
     in_proj C→2E (x, z) · depthwise Conv2d(d_conv, 'same') · SiLU · cross_scan (K directions) · one grouped
@@ -267,14 +273,6 @@ class SS2D(nn.Module):
         self.out_norm = nn.LayerNorm(E)
         self.out_proj = nn.Linear(E, d_model, bias=bias)
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
-
-    @property
-    def backend(self) -> str:
-        return self.core.backend
-
-    @backend.setter
-    def backend(self, name: str) -> None:
-        self.core.backend = name
 
     def forward(
         self, x: Tensor, h0: Tensor | None = None, return_last_state: bool = False

@@ -21,7 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("fsi2p.engine.train", "train a model (single process, or under torchrun for DDP)"),
     "eval": ("fsi2p.engine.evaluate", "evaluate a checkpoint with the 2D3D-MATR protocol"),
     "register": ("fsi2p.api", "register your own image + intrinsics + point cloud"),
-    "demo": ("fsi2p.demo", "synthetic rooms -> prepared pairs -> ground-truth check, no download needed"),
+    "demo": ("fsi2p.demo", "register synthetic (or your raw) pairs with the shipped model, no download needed"),
+    "export": ("fsi2p.engine.export", "slim a checkpoint to one weights file (optionally fp16) for sharing"),
 }
 
 

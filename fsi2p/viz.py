@@ -163,3 +163,18 @@ def draw_overlay(image: np.ndarray, cloud: np.ndarray, T: np.ndarray, K: np.ndar
         text = f"{label + ': ' if label else ''}nothing in view"
     _label(canvas, text)
     return canvas
+
+
+def panel(images: list[np.ndarray], gap: int = 4) -> np.ndarray:
+    """Images of the same height side by side, ``gap`` white pixels apart -> (H, sum W + gaps, 3) uint8 RGB."""
+    if not images:
+        raise ValueError("panel needs at least one image")
+    h = images[0].shape[0]
+    if any(im.shape[0] != h for im in images):
+        raise ValueError(f"panel images differ in height: {[im.shape[0] for im in images]}")
+    parts: list[np.ndarray] = []
+    for i, im in enumerate(images):
+        if i:
+            parts.append(np.full((h, gap, 3), 255, np.uint8))
+        parts.append(_canvas(im, 0.0))
+    return np.concatenate(parts, axis=1)

@@ -1,0 +1,131 @@
+"""``fsi2p demo``: registration with a checkpoint (toy weights here; the shipped one when present), the figures,
+the ground-truth-only mode and its user errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fsi2p import api, cli
+from fsi2p.data.synth import generate
+from test_api import make_checkpoint
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory) -> Path:
+    """One small synthetic room in the raw 7-Scenes layout (what ``--data`` takes)."""
+    out = tmp_path_factory.mktemp("demo") / "raw"
+    generate(out, scenes=1, frames=20, seed=3, height=96, width=128, sequences=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def toy_ckpt(tmp_path_factory) -> Path:
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "toy.safetensors")
+
+
+def _png(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None, path
+    return img
+
+
+def test_demo_registers_pairs_and_writes_figures(raw, toy_ckpt, tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = cli.main(["demo", "--data", str(raw), "--checkpoint", str(toy_ckpt), "--pairs", "3", "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "RRE deg" in text and "registration recall" in text
+    report = json.loads((out / "demo.json").read_text())
+    assert report["summary"]["pairs"] == len(report["pairs"]) == 3
+    for row in report["pairs"]:
+        assert row["correspondences"] >= 0 and 0.0 <= row["score"] <= 1.0
+        assert row["registered"] == (row["success"] and row["rmse_m"] < 0.1)
+    m, o, d = (_png(out / n) for n in ("matches.png", "overlay.png", "demo.png"))
+    assert m.shape == o.shape == (96, 128, 3)
+    assert d.shape == (96, 3 * 128 + 2 * 4, 3)  # matches | estimate | ground truth
+    assert (out / "demo.marker").is_file()
+
+
+def test_demo_is_deterministic(raw, toy_ckpt, tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert cli.main(["demo", "--data", str(raw), "--checkpoint", str(toy_ckpt), "--pairs", "2",
+                         "--out", str(out)]) == 0
+        rows = json.loads((out / "demo.json").read_text())["pairs"]
+        runs.append([(r["inliers"], r["rre_deg"]) for r in rows])
+    assert runs[0] == runs[1] or np.allclose(np.array(runs[0], float), np.array(runs[1], float), equal_nan=True)
+
+
+def test_demo_check_mode_needs_no_model(raw, tmp_path):
+    out = tmp_path / "check"
+    assert cli.main(["demo", "--data", str(raw), "--check", "--pairs", "2", "--out", str(out)]) == 0
+    report = json.loads((out / "check.json").read_text())
+    assert report["total"]["pairs"] >= 1
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--pairs", "0"], "--pairs"),
+    (["--data", "/nonexistent/raw"], "not a folder"),
+    (["--checkpoint", "/nonexistent/model.safetensors"], "no such file"),
+])
+def test_demo_user_errors(args, message, tmp_path, capsys):
+    rc = cli.main(["demo", "--out", str(tmp_path / "d"), *args])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error:") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "d" / "demo.json").exists()
+
+
+def test_demo_refuses_a_foreign_output_folder(tmp_path, capsys):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("keep me")
+    rc = cli.main(["demo", "--out", str(tmp_path / "mine"), "--check"])
+    assert rc == 2 and "not an earlier demo folder" in capsys.readouterr().err
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "keep me"
+
+
+@pytest.mark.skipif(not api.DEMO_CHECKPOINT.is_file(), reason="no shipped checkpoint in this checkout")
+def test_shipped_checkpoint_loads_without_pickle_and_is_fsi2p():
+    from safetensors import safe_open
+
+    with safe_open(str(api.DEMO_CHECKPOINT), "pt") as f:  # safetensors: tensors + JSON metadata, no code
+        meta = f.metadata()
+    assert json.loads(meta["fsi2p.config"])["name"] == "fsi2p-cpu-small"
+    assert api.DEMO_CHECKPOINT.stat().st_size < 30 * 2 ** 20
+    card = json.loads((api.DEMO_CHECKPOINT.parent / "demo.json").read_text())
+    assert "command" in card and "metrics" in card
+    reg = api.Registrator.from_checkpoint(None, device="cpu")
+    assert reg.cfg.model.interaction.enabled and reg.cfg.data.neighbor_limits is not None
+
+
+def test_export_half_keeps_config_and_halves_the_file(toy_ckpt, tmp_path, capsys):
+    from fsi2p.engine import checkpoint as ckpt
+
+    out = tmp_path / "slim.safetensors"
+    assert cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(out), "--half"]) == 0
+    assert "fp16" in capsys.readouterr().out
+    full, cfg_full = ckpt.load_weights(toy_ckpt)
+    half, cfg_half = ckpt.load_weights(out)
+    assert cfg_half == cfg_full and set(half) == set(full)
+    for k, v in full.items():
+        if v.is_floating_point():
+            assert half[k].dtype == torch.float16 and torch.equal(half[k], v.half())
+        else:
+            assert torch.equal(half[k], v)
+    assert out.stat().st_size < 0.6 * toy_ckpt.stat().st_size
+    reg = api.Registrator.from_checkpoint(out, device="cpu")  # fp16 weights load into the fp32 model
+    assert next(reg.model.parameters()).dtype == torch.float32
+
+
+@pytest.mark.parametrize("out, message", [("w.pt", "must end in .safetensors"), ("dir.safetensors", "is a folder")])
+def test_export_user_errors(toy_ckpt, tmp_path, out, message, capsys):
+    (tmp_path / "dir.safetensors").mkdir()
+    rc = cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(tmp_path / out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and err.count("\n") == 1

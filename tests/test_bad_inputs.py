@@ -29,6 +29,15 @@ from test_api import make_checkpoint, toy_config, write_inputs
 from test_clouds import write_pcd, write_ply
 from toy import toy_pair
 
+_PATCHES: list[pytest.MonkeyPatch] = []  # patches a case builder made, undone after each test
+
+
+@pytest.fixture(autouse=True)
+def _undo_case_patches():
+    yield
+    while _PATCHES:
+        _PATCHES.pop().undo()
+
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> dict[str, Path]:
@@ -115,8 +124,11 @@ def _ckpt_no_limits(tmp: Path, base: dict) -> dict:
 
 
 def _no_checkpoint(tmp: Path, base: dict) -> dict:
-    if api.DEMO_CHECKPOINT.is_file():
-        pytest.skip("a shipped checkpoint exists")
+    # an install without the shipped checkpoint (the case builders run inside the test, so patching here holds
+    # for this test's CLI call only; monkeypatch is not available to builders)
+    patch = pytest.MonkeyPatch()
+    patch.setattr(api, "DEMO_CHECKPOINT", tmp / "not-installed" / "demo.safetensors")
+    _PATCHES.append(patch)
     return {"--checkpoint": None}
 
 

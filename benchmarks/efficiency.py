@@ -136,7 +136,8 @@ def child(config: str, overrides: list[str], data: str, repeats: int, pairs: int
         def pre(mod, args):
             captured["t0"] = time.perf_counter()
             if capture and "inputs" not in captured:
-                captured["inputs"] = ([m.detach().cpu().contiguous() for m in args[0]], args[1].detach().cpu().contiguous())
+                maps = [m.detach().cpu().contiguous() for m in args[0]]
+                captured["inputs"] = (maps, args[1].detach().cpu().contiguous())
 
         def post(mod, args, out):
             module_times.append(time.perf_counter() - captured["t0"])
@@ -227,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"# Table 3 analogue ({args.size}, {args.device})", "", f"`{meta['command']}` — OMP threads "
              f"{meta['threads']}, load average {tuple(round(x, 2) for x in meta['load_average'])}; each variant in "
              "its own process, median eval-mode forward over the same test pairs.", "",
-             "| model | inference (s) | peak memory (MB) | parameters | interaction alone (s) | its peak-RSS increase (MB) "
+             "| model | inference (s) | peak memory (MB) | parameters | interaction alone (s) "
+             "| its peak-RSS increase (MB) "
              "| its parameters | interaction inside the model (s) |", "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['variant']} | {r['inference_s']:.3f} | {r['peak_mb']:.0f} | {r['parameters'] / 1e6:.2f} M | "
               f"{r['module_s']:.3f} | {r['module_peak_extra_mb']:.0f} | {r['module_parameters'] / 1e6:.2f} M | "

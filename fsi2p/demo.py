@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pnp", choices=("poselib", "opencv"), default="poselib", help="PnP backend")
     parser.add_argument("--checkpoint", default=None, help="model to register with (default: the shipped one)")
     parser.add_argument("--data", default=None,
-                        help="a raw 7-Scenes-style folder (e.g. ../shared/data/sun3d-office) instead of synthetic rooms")
+                        help="raw 7-Scenes-style folder (e.g. ../shared/data/sun3d-office) instead of synthetic rooms")
     parser.add_argument("--pairs", type=int, default=8, help="pairs to register (default 8)")
     parser.add_argument("--check", action="store_true", help="only check the ground truth (no model)")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda, auto")

@@ -56,6 +56,9 @@ CONFIGS = {
     "plain-no-options": dict(b=1, E=6, L=70, N=3, z=False, D=False, bias=False, h0=False, softplus=False),
     "mixed-groups-z-h0": dict(b=2, E=12, L=19, N=5, GB=4, GC=2, D=False, bias=False),
     "single-step": dict(b=1, E=4, L=1, N=2, GB=1, GC=0),
+    # fused specialises its kernels for these state sizes (fused.SPECIALISED_N): the same checks for them
+    "specialised-N8": dict(b=2, E=6, L=45, N=8, GB=2, GC=0),
+    "specialised-N16": dict(b=1, E=4, L=29, N=16, GB=1, GC=1, h0=False),
 }
 
 

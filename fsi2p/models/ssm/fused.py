@@ -2,7 +2,10 @@
 
 Forward, in parallel over (batch, channel): one pass over t keeps the state (N values) in a small buffer and
 writes only the outputs, the states at chunk boundaries (every T steps, (b, E, L/T, N)), the last state and — with
-a gate — the pre-gate output (b, E, L). Nothing of size (L, E, N) is ever materialised.
+a gate — the pre-gate output (b, E, L); when a backward will follow, also dt, softplus'(delta + bias) and
+sigmoid(z) (each (b, E, L)), so the backward runs no exp outside the recurrence. Nothing of size (L, E, N) is
+ever materialised. Kernels are compiled per state size N for N in :data:`SPECIALISED_N` (N a compile-time
+constant: the N loops become whole vectors), generic otherwise (:func:`kernels`).
 
 Backward, in parallel over (batch, group, channel tile): chunks are visited last to first; for each channel of the
 tile the chunk's states and decays are recomputed from its stored start state into (T+1, N) buffers, then the
@@ -189,260 +192,296 @@ if AVAILABLE:
         for i in range(x.size):
             out[i] = _softplus(x[i])
 
-    # ---------------------------------------------------------------- forward
-    @njit(nogil=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-    def _fwd_kernel(j0, j1, u, delta, A, Bm, Cm, Dv, z, bias, h0, cst, has_z, has_h0, softplus, T, out, yz, hs, last):
-        """u, delta, z, out: (b, E, L); A: (E, N); Bm, Cm: (b, G, L, N); Dv, bias: (E,); h0, last: (b, E, N);
-        hs: (b, E, nc, N) chunk-start states; yz: (b, E, L) pre-gate output, kept for the gate's backward (only
-        written with z); cst = [1] in the compute dtype (numba types literals as fp64).
-        Flags are runtime arguments so each dtype compiles once. Per chunk: a pre-pass over t (dt, dt·u), the
-        sequential pass (vectorised over n), a post-pass (skip, gate) — the t-passes vectorise over t."""
-        nb, E, L = u.shape
-        N = A.shape[1]
-        G = Bm.shape[1]
-        Eg = E // G
-        nc = hs.shape[2]
-        one = cst[0]
-        zero = one - one
-        for bd in range(j0, j1):  # jobs = (batch, channel) pairs; threads get disjoint ranges
-            b = bd // E
-            d = bd % E
-            Bg = Bm[b, d // Eg]
-            Cg = Cm[b, d // Eg]
-            h = np.zeros(N, A.dtype)
-            if has_h0:
-                for n in range(N):
-                    h[n] = h0[b, d, n]
-            dtb = np.empty(T, A.dtype)
-            dtub = np.empty(T, A.dtype)
-            yb = np.empty(T, A.dtype)
-            Ad = A[d]
-            Dd = Dv[d]
-            bias_d = bias[d]
-            ub = u[b, d]
-            for c in range(nc):
-                t0 = c * T
-                t0u = np.uint64(t0)  # unsigned index: no wrap-around select, so the t-passes vectorise
-                tc = min(L, t0 + T) - t0
-                for n in range(N):
-                    hs[b, d, c, n] = h[n]
-                db = delta[b, d, t0:t0 + tc]
-                for i in range(tc):
-                    ti = t0u + np.uint64(i)
-                    raw = db[i] + bias_d
-                    dt = _softplus(raw) if softplus else raw
-                    dtb[i] = dt
-                    dtub[i] = dt * ub[ti]
-                for i in range(tc):
-                    dt = dtb[i]
-                    dtu = dtub[i]
-                    y = zero
+    def _make_kernels(NS: int):
+        """(forward, backward) kernels for state size N = NS, a compile-time constant, so LLVM unrolls the N loops
+        into whole vectors with no trip-count checks or remainder loops (measured: backward 16 % faster at N=16);
+        NS = 0 gives the generic kernels that read N from A. numba caches each closure variant on disk."""
+
+        # ---------------------------------------------------------------- forward
+        @njit(nogil=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
+        def _fwd_kernel(j0, j1, u, delta, A, Bm, Cm, Dv, z, bias, h0, cst, has_z, has_h0, softplus, T, out, yz, hs,
+                        last, keep, dts, sps, sgz):
+            """u, delta, z, out: (b, E, L); A: (E, N); Bm, Cm: (b, G, L, N); Dv, bias: (E,); h0, last: (b, E, N);
+            hs: (b, E, nc, N) chunk-start states; yz: (b, E, L) pre-gate output, kept for the gate's backward (only
+            written with z); dts, sps, sgz: (b, E, L) dt, softplus'(delta + bias) and sigmoid(z), written only when
+            ``keep`` (a backward will follow) so the backward recomputes no per-step exp (sps only with softplus, sgz
+            only with z); cst = [1] in the compute dtype
+            (numba types literals as fp64).
+            Flags are runtime arguments so each dtype compiles once. Per chunk: a pre-pass over t (dt, dt·u), the
+            sequential pass (vectorised over n), a post-pass (skip, gate) — the t-passes vectorise over t."""
+            nb, E, L = u.shape
+            N = A.shape[1] if NS == 0 else NS  # NS: compile-time constant (0 = generic)
+            G = Bm.shape[1]
+            Eg = E // G
+            nc = hs.shape[2]
+            one = cst[0]
+            zero = one - one
+            for bd in range(j0, j1):  # jobs = (batch, channel) pairs; threads get disjoint ranges
+                b = bd // E
+                d = bd % E
+                Bg = Bm[b, d // Eg]
+                Cg = Cm[b, d // Eg]
+                h = np.zeros(N, A.dtype)
+                if has_h0:
                     for n in range(N):
-                        hn = _exp(dt * Ad[n]) * h[n] + dtu * Bg[t0 + i, n]
-                        h[n] = hn
-                        y += Cg[t0 + i, n] * hn
-                    yb[i] = y
-                ob = out[b, d, t0:t0 + tc]
-                if has_z:
-                    zb = z[b, d, t0:t0 + tc]
-                    yzb = yz[b, d, t0:t0 + tc]
+                        h[n] = h0[b, d, n]
+                dtb = np.empty(T, A.dtype)
+                dtub = np.empty(T, A.dtype)
+                yb = np.empty(T, A.dtype)
+                Ad = A[d]
+                Dd = Dv[d]
+                bias_d = bias[d]
+                ub = u[b, d]
+                for c in range(nc):
+                    t0 = c * T
+                    t0u = np.uint64(t0)  # unsigned index: no wrap-around select, so the t-passes vectorise
+                    tc = min(L, t0 + T) - t0
+                    for n in range(N):
+                        hs[b, d, c, n] = h[n]
+                    db = delta[b, d, t0:t0 + tc]
                     for i in range(tc):
                         ti = t0u + np.uint64(i)
-                        yzb[i] = yb[i] + Dd * ub[ti]
-                    for i in range(tc):
-                        zt = zb[i]
-                        ob[i] = yzb[i] * zt * _sigmoid(zt, one)
-                else:
-                    for i in range(tc):
-                        ti = t0u + np.uint64(i)
-                        ob[i] = yb[i] + Dd * ub[ti]
-            for n in range(N):
-                last[b, d, n] = h[n]
-
-    # ---------------------------------------------------------------- backward
-    @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-    def _bwd_kernel(
-        u, delta, A, Bm, Cm, Dv, z, yz, bias, hs, gout, glast, cst, has_z, softplus, T, ntiles,
-        du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0,
-        hbuf, abuf, carry, dA_acc, sc_acc, tb,
-    ):
-        """Gradients of the scan, in parallel (prange) over jobs = (batch, group, channel tile).
-
-        Inputs as in the forward (yz: its pre-gate output) plus gout (b, E, L) and glast (b, E, N). Outputs: du,
-        ddelta, dz (b, E, L); dA_b (b, E, N), dD_b, dbias_b (b, E) per batch (summed by the caller); dB_t, dC_t
-        (b, G, ntiles, L, N) per channel tile (summed by the caller); dh0 (b, E, N).
-        Scratch, one slice per job and channel slot s ∈ {0, 1} (passed in, not allocated here): hbuf, abuf
-        (jobs, 2, T+1, N) — the chunk's states h_{t0-1..t1-1} and decays; tb (jobs, 2, 6, T) — dt, dt·u,
-        softplus', dy, sum_n g·B and sum_n A·w of the chunk's steps; carry, dA_acc (jobs, ts, N) — per channel
-        of the tile, the adjoint flowing in from the right and the dA sum; sc_acc (jobs, ts, 2) — the dD and
-        dbias sums.
-
-        Why prange and the scratch arguments: numba marks the arguments of a parfor body ``noalias`` when the
-        body makes no array views, and only then can LLVM vectorise the fused adjoint loop (which writes six
-        arrays) without per-row runtime overlap checks (measured 3x faster). Channels go through the adjoint in
-        pairs: one read-modify-write of dB/dC serves two channels and two carry chains overlap (1.5x faster)."""
-        nb, E, L = u.shape
-        N = A.shape[1]
-        G = Bm.shape[1]
-        Eg = E // G
-        nc = hs.shape[2]
-        ts = -(-Eg // ntiles)  # channels per tile
-        one = cst[0]
-        zero = one - one
-        njobs = nb * G * ntiles
-        for job in prange(njobs):
-            b = job // (G * ntiles)
-            g = (job // ntiles) % G
-            j = job % ntiles
-            d_lo = g * Eg + min(Eg, j * ts)
-            nd = g * Eg + min(Eg, (j + 1) * ts) - d_lo
-            for k in range(nd):
-                for n in range(N):
-                    carry[job, k, n] = glast[b, d_lo + k, n]
-                    dA_acc[job, k, n] = zero
-                sc_acc[job, k, 0] = zero
-                sc_acc[job, k, 1] = zero
-            for c in range(nc - 1, -1, -1):
-                t0 = c * T
-                # unsigned time index for the t-passes: numba wraps negative (signed) indices, and since LLVM
-                # cannot prove t0 >= 0 in this reversed loop the t-passes would not vectorise (measured 3.5x)
-                t0u = np.uint64(t0)
-                tc = min(L, t0 + T) - t0
-                for k0 in range(0, nd, 2):
-                    m = min(2, nd - k0)  # channels in this pass (2, or 1 for an odd tail)
-                    for s in range(m):
-                        d = d_lo + k0 + s
-                        bias_d = bias[d]
-                        # t-passes over the chunk (vectorise over t): dt, dt·u, softplus', dy, dz
-                        if softplus:
-                            for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                tb[job, s, 0, i] = _softplus(delta[b, d, ti] + bias_d)
-                            for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                raw = delta[b, d, ti] + bias_d
-                                tb[job, s, 2, i] = one if raw > 20.0 else _sigmoid(raw, one)
-                        else:
-                            for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                tb[job, s, 0, i] = delta[b, d, ti] + bias_d
+                        raw = db[i] + bias_d
+                        dt = _softplus(raw) if softplus else raw
+                        dtb[i] = dt
+                        dtub[i] = dt * ub[ti]
+                    if keep:  # for the backward: dt and softplus'(raw) = sigmoid(raw), so it runs no exp for them
+                        dsb = dts[b, d, t0:t0 + tc]
                         for i in range(tc):
-                            ti = t0u + np.uint64(i)
-                            tb[job, s, 1, i] = tb[job, s, 0, i] * u[b, d, ti]
-                        if has_z:
+                            dsb[i] = dtb[i]
+                        if softplus:
+                            spb = sps[b, d, t0:t0 + tc]
                             for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                zt = z[b, d, ti]
-                                sg = _sigmoid(zt, one)
-                                go = gout[b, d, ti]
-                                dz[b, d, ti] = go * yz[b, d, ti] * sg * (one + zt * (one - sg))
-                                tb[job, s, 3, i] = go * zt * sg
-                        else:
-                            for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                tb[job, s, 3, i] = gout[b, d, ti]
-                        # recompute the chunk's decays and states from its stored start state
+                                raw = db[i] + bias_d
+                                spb[i] = one if raw > 20.0 else _sigmoid(raw, one)
+                    for i in range(tc):
+                        dt = dtb[i]
+                        dtu = dtub[i]
+                        y = zero
                         for n in range(N):
-                            hbuf[job, s, 0, n] = hs[b, d, c, n]
-                        for i in range(tc):
-                            dt = tb[job, s, 0, i]
-                            dtu = tb[job, s, 1, i]
-                            for n in range(N):
-                                a = _exp(dt * A[d, n])
-                                abuf[job, s, i, n] = a
-                                hbuf[job, s, i + 1, n] = a * hbuf[job, s, i, n] + dtu * Bm[b, g, t0 + i, n]
-                    # adjoint back through the chunk, every gradient term in one pass per step
-                    if m == 2:
-                        k1 = k0 + 1
-                        d0 = d_lo + k0
-                        d1 = d0 + 1
-                        for i in range(tc - 1, -1, -1):
-                            t = t0 + i
-                            dt0 = tb[job, 0, 0, i]
-                            dtu0 = tb[job, 0, 1, i]
-                            dy0 = tb[job, 0, 3, i]
-                            dt1 = tb[job, 1, 0, i]
-                            dtu1 = tb[job, 1, 1, i]
-                            dy1 = tb[job, 1, 3, i]
-                            sgB0 = zero
-                            sAw0 = zero
-                            sgB1 = zero
-                            sAw1 = zero
-                            for n in range(N):
-                                cc = Cm[b, g, t, n]
-                                bb = Bm[b, g, t, n]
-                                gh0 = carry[job, k0, n] + dy0 * cc  # dL/dh_t
-                                gh1 = carry[job, k1, n] + dy1 * cc
-                                dC_t[b, g, j, t, n] += dy0 * hbuf[job, 0, i + 1, n] + dy1 * hbuf[job, 1, i + 1, n]
-                                dB_t[b, g, j, t, n] += gh0 * dtu0 + gh1 * dtu1
-                                sgB0 += gh0 * bb
-                                sgB1 += gh1 * bb
-                                a0 = abuf[job, 0, i, n]
-                                a1 = abuf[job, 1, i, n]
-                                w0 = gh0 * a0 * hbuf[job, 0, i, n]
-                                w1 = gh1 * a1 * hbuf[job, 1, i, n]
-                                dA_acc[job, k0, n] += dt0 * w0
-                                dA_acc[job, k1, n] += dt1 * w1
-                                sAw0 += A[d0, n] * w0
-                                sAw1 += A[d1, n] * w1
-                                carry[job, k0, n] = gh0 * a0  # dL/dh_{t-1} through h_t
-                                carry[job, k1, n] = gh1 * a1
-                            tb[job, 0, 4, i] = sgB0
-                            tb[job, 0, 5, i] = sAw0
-                            tb[job, 1, 4, i] = sgB1
-                            tb[job, 1, 5, i] = sAw1
-                    else:
-                        d0 = d_lo + k0
-                        for i in range(tc - 1, -1, -1):
-                            t = t0 + i
-                            dt0 = tb[job, 0, 0, i]
-                            dtu0 = tb[job, 0, 1, i]
-                            dy0 = tb[job, 0, 3, i]
-                            sgB0 = zero
-                            sAw0 = zero
-                            for n in range(N):
-                                gh0 = carry[job, k0, n] + dy0 * Cm[b, g, t, n]
-                                dC_t[b, g, j, t, n] += dy0 * hbuf[job, 0, i + 1, n]
-                                dB_t[b, g, j, t, n] += gh0 * dtu0
-                                sgB0 += gh0 * Bm[b, g, t, n]
-                                a0 = abuf[job, 0, i, n]
-                                w0 = gh0 * a0 * hbuf[job, 0, i, n]
-                                dA_acc[job, k0, n] += dt0 * w0
-                                sAw0 += A[d0, n] * w0
-                                carry[job, k0, n] = gh0 * a0
-                            tb[job, 0, 4, i] = sgB0
-                            tb[job, 0, 5, i] = sAw0
-                    # t-pass: du, d(delta) and the dD / dbias sums from the per-step sums (vectorises over t)
-                    for s in range(m):
-                        d = d_lo + k0 + s
-                        Dd = Dv[d]
+                            hn = _exp(dt * Ad[n]) * h[n] + dtu * Bg[t0 + i, n]
+                            h[n] = hn
+                            y += Cg[t0 + i, n] * hn
+                        yb[i] = y
+                    ob = out[b, d, t0:t0 + tc]
+                    if has_z:
+                        zb = z[b, d, t0:t0 + tc]
+                        yzb = yz[b, d, t0:t0 + tc]
                         for i in range(tc):
                             ti = t0u + np.uint64(i)
-                            du[b, d, ti] = tb[job, s, 3, i] * Dd + tb[job, s, 0, i] * tb[job, s, 4, i]
-                        if softplus:
+                            yzb[i] = yb[i] + Dd * ub[ti]
+                        if keep:
+                            sgb = sgz[b, d, t0:t0 + tc]
                             for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                ddt = tb[job, s, 5, i] + u[b, d, ti] * tb[job, s, 4, i]
-                                ddelta[b, d, ti] = ddt * tb[job, s, 2, i]
+                                zt = zb[i]
+                                sg = _sigmoid(zt, one)
+                                sgb[i] = sg
+                                ob[i] = yzb[i] * zt * sg
                         else:
                             for i in range(tc):
-                                ti = t0u + np.uint64(i)
-                                ddelta[b, d, ti] = tb[job, s, 5, i] + u[b, d, ti] * tb[job, s, 4, i]
-                        sD = zero
-                        sb = zero
+                                zt = zb[i]
+                                ob[i] = yzb[i] * zt * _sigmoid(zt, one)
+                    else:
                         for i in range(tc):
                             ti = t0u + np.uint64(i)
-                            sD += tb[job, s, 3, i] * u[b, d, ti]
-                            sb += ddelta[b, d, ti]
-                        sc_acc[job, k0 + s, 0] += sD
-                        sc_acc[job, k0 + s, 1] += sb
-            for k in range(nd):
-                d = d_lo + k
-                dD_b[b, d] = sc_acc[job, k, 0]
-                dbias_b[b, d] = sc_acc[job, k, 1]
+                            ob[i] = yb[i] + Dd * ub[ti]
                 for n in range(N):
-                    dA_b[b, d, n] = dA_acc[job, k, n]
-                    dh0[b, d, n] = carry[job, k, n]
+                    last[b, d, n] = h[n]
+
+        # ---------------------------------------------------------------- backward
+        @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
+        def _bwd_kernel(
+            u, dts, sps, sgz, A, Bm, Cm, Dv, z, yz, hs, gout, glast, cst, has_z, softplus, T, ntiles,
+            du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0,
+            hbuf, abuf, carry, dA_acc, sc_acc, tb,
+        ):
+            """Gradients of the scan, in parallel (prange) over jobs = (batch, group, channel tile).
+
+            Inputs as in the forward (yz: its pre-gate output; dts, sps, sgz: its dt, softplus' and sigmoid(z)) plus
+            gout (b, E, L) and glast (b, E, N). Outputs: du,
+            ddelta, dz (b, E, L); dA_b (b, E, N), dD_b, dbias_b (b, E) per batch (summed by the caller); dB_t, dC_t
+            (b, G, ntiles, L, N) per channel tile (summed by the caller); dh0 (b, E, N).
+            Scratch, one slice per job and channel slot s ∈ {0, 1} (passed in, not allocated here): hbuf, abuf
+            (jobs, 2, T+1, N) — the chunk's states h_{t0-1..t1-1} and decays; tb (jobs, 2, 6, T) — dt, dt·u,
+            softplus', dy, sum_n g·B and sum_n A·w of the chunk's steps; carry, dA_acc (jobs, ts, N) — per channel
+            of the tile, the adjoint flowing in from the right and the dA sum; sc_acc (jobs, ts, 2) — the dD and
+            dbias sums.
+
+            Why prange and the scratch arguments: numba marks the arguments of a parfor body ``noalias`` when the
+            body makes no array views, and only then can LLVM vectorise the fused adjoint loop (which writes six
+            arrays) without per-row runtime overlap checks (measured 3x faster). Channels go through the adjoint in
+            pairs: one read-modify-write of dB/dC serves two channels and two carry chains overlap (1.5x faster)."""
+            nb, E, L = u.shape
+            N = A.shape[1] if NS == 0 else NS  # NS: compile-time constant (0 = generic)
+            G = Bm.shape[1]
+            Eg = E // G
+            nc = hs.shape[2]
+            ts = -(-Eg // ntiles)  # channels per tile
+            one = cst[0]
+            zero = one - one
+            njobs = nb * G * ntiles
+            for job in prange(njobs):
+                b = job // (G * ntiles)
+                g = (job // ntiles) % G
+                j = job % ntiles
+                d_lo = g * Eg + min(Eg, j * ts)
+                nd = g * Eg + min(Eg, (j + 1) * ts) - d_lo
+                for k in range(nd):
+                    for n in range(N):
+                        carry[job, k, n] = glast[b, d_lo + k, n]
+                        dA_acc[job, k, n] = zero
+                    sc_acc[job, k, 0] = zero
+                    sc_acc[job, k, 1] = zero
+                for c in range(nc - 1, -1, -1):
+                    t0 = c * T
+                    # unsigned time index for the t-passes: numba wraps negative (signed) indices, and since LLVM
+                    # cannot prove t0 >= 0 in this reversed loop the t-passes would not vectorise (measured 3.5x)
+                    t0u = np.uint64(t0)
+                    tc = min(L, t0 + T) - t0
+                    for k0 in range(0, nd, 2):
+                        m = min(2, nd - k0)  # channels in this pass (2, or 1 for an odd tail)
+                        for s in range(m):
+                            d = d_lo + k0 + s
+                            # t-passes over the chunk (vectorise over t): dt, dt·u, softplus', dy, dz — dt, softplus'
+                            # and sigmoid(z) come from the forward, so no exp runs here
+                            for i in range(tc):
+                                ti = t0u + np.uint64(i)
+                                tb[job, s, 0, i] = dts[b, d, ti]
+                            if softplus:
+                                for i in range(tc):
+                                    ti = t0u + np.uint64(i)
+                                    tb[job, s, 2, i] = sps[b, d, ti]
+                            for i in range(tc):
+                                ti = t0u + np.uint64(i)
+                                tb[job, s, 1, i] = tb[job, s, 0, i] * u[b, d, ti]
+                            if has_z:
+                                for i in range(tc):
+                                    ti = t0u + np.uint64(i)
+                                    zt = z[b, d, ti]
+                                    sg = sgz[b, d, ti]
+                                    go = gout[b, d, ti]
+                                    dz[b, d, ti] = go * yz[b, d, ti] * sg * (one + zt * (one - sg))
+                                    tb[job, s, 3, i] = go * zt * sg
+                            else:
+                                for i in range(tc):
+                                    ti = t0u + np.uint64(i)
+                                    tb[job, s, 3, i] = gout[b, d, ti]
+                            # recompute the chunk's decays and states from its stored start state
+                            for n in range(N):
+                                hbuf[job, s, 0, n] = hs[b, d, c, n]
+                            for i in range(tc):
+                                dt = tb[job, s, 0, i]
+                                dtu = tb[job, s, 1, i]
+                                for n in range(N):
+                                    a = _exp(dt * A[d, n])
+                                    abuf[job, s, i, n] = a
+                                    hbuf[job, s, i + 1, n] = a * hbuf[job, s, i, n] + dtu * Bm[b, g, t0 + i, n]
+                        # adjoint back through the chunk, every gradient term in one pass per step
+                        if m == 2:
+                            k1 = k0 + 1
+                            d0 = d_lo + k0
+                            d1 = d0 + 1
+                            for i in range(tc - 1, -1, -1):
+                                t = t0 + i
+                                dt0 = tb[job, 0, 0, i]
+                                dtu0 = tb[job, 0, 1, i]
+                                dy0 = tb[job, 0, 3, i]
+                                dt1 = tb[job, 1, 0, i]
+                                dtu1 = tb[job, 1, 1, i]
+                                dy1 = tb[job, 1, 3, i]
+                                sgB0 = zero
+                                sAw0 = zero
+                                sgB1 = zero
+                                sAw1 = zero
+                                for n in range(N):
+                                    cc = Cm[b, g, t, n]
+                                    bb = Bm[b, g, t, n]
+                                    gh0 = carry[job, k0, n] + dy0 * cc  # dL/dh_t
+                                    gh1 = carry[job, k1, n] + dy1 * cc
+                                    dC_t[b, g, j, t, n] += dy0 * hbuf[job, 0, i + 1, n] + dy1 * hbuf[job, 1, i + 1, n]
+                                    dB_t[b, g, j, t, n] += gh0 * dtu0 + gh1 * dtu1
+                                    sgB0 += gh0 * bb
+                                    sgB1 += gh1 * bb
+                                    a0 = abuf[job, 0, i, n]
+                                    a1 = abuf[job, 1, i, n]
+                                    w0 = gh0 * a0 * hbuf[job, 0, i, n]
+                                    w1 = gh1 * a1 * hbuf[job, 1, i, n]
+                                    dA_acc[job, k0, n] += dt0 * w0
+                                    dA_acc[job, k1, n] += dt1 * w1
+                                    sAw0 += A[d0, n] * w0
+                                    sAw1 += A[d1, n] * w1
+                                    carry[job, k0, n] = gh0 * a0  # dL/dh_{t-1} through h_t
+                                    carry[job, k1, n] = gh1 * a1
+                                tb[job, 0, 4, i] = sgB0
+                                tb[job, 0, 5, i] = sAw0
+                                tb[job, 1, 4, i] = sgB1
+                                tb[job, 1, 5, i] = sAw1
+                        else:
+                            d0 = d_lo + k0
+                            for i in range(tc - 1, -1, -1):
+                                t = t0 + i
+                                dt0 = tb[job, 0, 0, i]
+                                dtu0 = tb[job, 0, 1, i]
+                                dy0 = tb[job, 0, 3, i]
+                                sgB0 = zero
+                                sAw0 = zero
+                                for n in range(N):
+                                    gh0 = carry[job, k0, n] + dy0 * Cm[b, g, t, n]
+                                    dC_t[b, g, j, t, n] += dy0 * hbuf[job, 0, i + 1, n]
+                                    dB_t[b, g, j, t, n] += gh0 * dtu0
+                                    sgB0 += gh0 * Bm[b, g, t, n]
+                                    a0 = abuf[job, 0, i, n]
+                                    w0 = gh0 * a0 * hbuf[job, 0, i, n]
+                                    dA_acc[job, k0, n] += dt0 * w0
+                                    sAw0 += A[d0, n] * w0
+                                    carry[job, k0, n] = gh0 * a0
+                                tb[job, 0, 4, i] = sgB0
+                                tb[job, 0, 5, i] = sAw0
+                        # t-pass: du, d(delta) and the dD / dbias sums from the per-step sums (vectorises over t)
+                        for s in range(m):
+                            d = d_lo + k0 + s
+                            Dd = Dv[d]
+                            for i in range(tc):
+                                ti = t0u + np.uint64(i)
+                                du[b, d, ti] = tb[job, s, 3, i] * Dd + tb[job, s, 0, i] * tb[job, s, 4, i]
+                            if softplus:
+                                for i in range(tc):
+                                    ti = t0u + np.uint64(i)
+                                    ddt = tb[job, s, 5, i] + u[b, d, ti] * tb[job, s, 4, i]
+                                    ddelta[b, d, ti] = ddt * tb[job, s, 2, i]
+                            else:
+                                for i in range(tc):
+                                    ti = t0u + np.uint64(i)
+                                    ddelta[b, d, ti] = tb[job, s, 5, i] + u[b, d, ti] * tb[job, s, 4, i]
+                            sD = zero
+                            sb = zero
+                            for i in range(tc):
+                                ti = t0u + np.uint64(i)
+                                sD += tb[job, s, 3, i] * u[b, d, ti]
+                                sb += ddelta[b, d, ti]
+                            sc_acc[job, k0 + s, 0] += sD
+                            sc_acc[job, k0 + s, 1] += sb
+                for k in range(nd):
+                    d = d_lo + k
+                    dD_b[b, d] = sc_acc[job, k, 0]
+                    dbias_b[b, d] = sc_acc[job, k, 1]
+                    for n in range(N):
+                        dA_b[b, d, n] = dA_acc[job, k, n]
+                        dh0[b, d, n] = carry[job, k, n]
+
+        return _fwd_kernel, _bwd_kernel
+
+
+SPECIALISED_N = (8, 16)  # the state sizes of the shipped configs (cpu-small d_state 8, paper 16)
+_KERNELS: dict[int, tuple] = {}
+
+
+def kernels(N: int) -> tuple:
+    """The (forward, backward) kernel pair for state size N (specialised for :data:`SPECIALISED_N`)."""
+    key = int(N) if int(N) in SPECIALISED_N else 0
+    if key not in _KERNELS:
+        _KERNELS[key] = _make_kernels(key)
+    return _KERNELS[key]
 
 
 def _np(x: Tensor) -> np.ndarray:
@@ -500,21 +539,27 @@ class _FusedScanFn(torch.autograd.Function):
         hs = np.empty((nb, E, nc, N), npdt)
         last = np.empty((nb, E, N), npdt)
         yz = np.empty((nb, E, L) if z is not None else (1, 1, 1), npdt)
+        keep = any(ctx.needs_input_grad)
+        tiny = (1, 1, 1)
+        dts = np.empty((nb, E, L) if keep else tiny, npdt)
+        sps = np.empty((nb, E, L) if keep and softplus else tiny, npdt)
+        sgz = np.empty((nb, E, L) if keep and z is not None else tiny, npdt)
+        fwd, _ = kernels(N)
         _run_jobs(
-            _fwd_kernel, nb * E,
+            fwd, nb * E,
             _np(u), _np(delta), _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z if z is not None else dummy), _np(bias),
             _np(h0 if h0 is not None else dummy), np.ones(1, npdt), z is not None, h0 is not None, bool(softplus), T,
-            out, yz, hs, last,
+            out, yz, hs, last, keep, dts, sps, sgz,
         )
-        ctx.save_for_backward(u, delta, A, Bt, Ct, Dv, z if z is not None else dummy, bias)
-        ctx.hs, ctx.yz = hs, yz
+        ctx.save_for_backward(u, A, Bt, Ct, Dv, z if z is not None else dummy)
+        ctx.hs, ctx.yz, ctx.dts, ctx.sps, ctx.sgz = hs, yz, dts, sps, sgz
         ctx.flags = (z is not None, D is not None, delta_bias is not None, h0 is not None, bool(softplus), T)
         return torch.from_numpy(out), torch.from_numpy(last)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gout, glast):  # type: ignore[override]
-        u, delta, A, Bt, Ct, Dv, z, bias = ctx.saved_tensors
+        u, A, Bt, Ct, Dv, z = ctx.saved_tensors
         has_z, has_D, has_bias, has_h0, softplus, T = ctx.flags
         nb, E, L = u.shape
         N = A.shape[1]
@@ -537,8 +582,9 @@ class _FusedScanFn(torch.autograd.Function):
         gl = glast if glast is not None else u.new_zeros(nb, E, N)
         go = gout if gout is not None else torch.zeros_like(u)
         njobs, ts = nb * G * ntiles, -(-(E // G) // ntiles)
-        _bwd_kernel(
-            _np(u), _np(delta), _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z), ctx.yz, _np(bias), ctx.hs,
+        _, bwd = kernels(N)
+        bwd(
+            _np(u), ctx.dts, ctx.sps, ctx.sgz, _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z), ctx.yz, ctx.hs,
             _np(go.to(u.dtype)), _np(gl.to(u.dtype)), np.ones(1, dtype), has_z, softplus, T, ntiles,
             du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0,
             np.empty((njobs, 2, T + 1, N), dtype), np.empty((njobs, 2, T + 1, N), dtype),

@@ -25,9 +25,11 @@ def _float(x: str) -> float:
         return math.nan
 
 
-def run_row(run: Path, eval_name: str) -> dict[str, Any]:
-    """One run's numbers: name, config, steps, s/iter (median of the logged windows), last validation, test."""
-    rows = list(csv.DictReader((run / "metrics.csv").open()))
+def run_row(run: Path, eval_name: str, steps: int | None = None) -> dict[str, Any]:
+    """One run's numbers: name, config, steps, s/iter (median of the logged windows), last validation, test.
+    ``steps``: only the metrics.csv rows up to this step (a run that went on after the evaluated checkpoint)."""
+    rows = [r for r in csv.DictReader((run / "metrics.csv").open())
+            if steps is None or int(r["step"]) <= steps]
     train = [r for r in rows if r["split"] == "train"]
     val = [r for r in rows if r["split"] == "val"]
     cfg_name = ""
@@ -76,9 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", nargs="+", required=True, type=Path)
     ap.add_argument("--eval", default="eval", help="name of each run's eval folder")
+    ap.add_argument("--steps", type=int, default=None, help="use metrics.csv rows up to this step only")
     ap.add_argument("--out", required=True, type=Path, help="output path without suffix (.json and .md are written)")
     args = ap.parse_args(argv)
-    rows = [run_row(r, args.eval) for r in args.runs]
+    rows = [run_row(r, args.eval, args.steps) for r in args.runs]
     command = "python benchmarks/runs_table.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps({"command": command, "rows": rows}, indent=1) + "\n")

@@ -322,5 +322,93 @@ def test_dinov2_needs_local_weights(tmp_path):
     save_file({"pos_embed": torch.zeros(1, 2, 3)}, str(path))
     assert set(load_dinov2_weights(str(path))) == {"pos_embed"}
     cfg.backbone.dinov2_checkpoint = str(path)
-    with pytest.raises(FsI2PError, match="not implemented"):
+    with pytest.raises(FsI2PError, match="not a DINOv2 ViT state dict"):
         build_model(cfg)
+
+
+def _tiny_dinov2_state(dim: int = 64, depth: int = 2, patch: int = 14, grid: int = 4, registers: int = 0,
+                       seed: int = 0) -> dict[str, torch.Tensor]:
+    """A random state dict in the official DINOv2 layout (what a real ViT-S/14 file holds, at toy width)."""
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *shape: torch.randn(*shape, generator=g) * 0.05  # noqa: E731
+    st = {"patch_embed.proj.weight": r(dim, 3, patch, patch), "patch_embed.proj.bias": r(dim),
+          "cls_token": r(1, 1, dim), "pos_embed": r(1, 1 + grid * grid, dim), "mask_token": r(1, dim),
+          "norm.weight": 1 + r(dim), "norm.bias": r(dim)}
+    if registers:
+        st["register_tokens"] = r(1, registers, dim)
+    for i in range(depth):
+        p = f"blocks.{i}."
+        st.update({p + "norm1.weight": 1 + r(dim), p + "norm1.bias": r(dim), p + "attn.qkv.weight": r(3 * dim, dim),
+                   p + "attn.qkv.bias": r(3 * dim), p + "attn.proj.weight": r(dim, dim), p + "attn.proj.bias": r(dim),
+                   p + "ls1.gamma": 1 + r(dim), p + "norm2.weight": 1 + r(dim), p + "norm2.bias": r(dim),
+                   p + "mlp.fc1.weight": r(4 * dim, dim), p + "mlp.fc1.bias": r(4 * dim),
+                   p + "mlp.fc2.weight": r(dim, 4 * dim), p + "mlp.fc2.bias": r(dim), p + "ls2.gamma": 1 + r(dim)})
+    return st
+
+
+def _vit_reference(st: dict[str, torch.Tensor], x: torch.Tensor, heads: int, registers: int = 0) -> torch.Tensor:
+    """Direct ViT forward from the state dict with explicit softmax attention (oracle for DinoViT)."""
+    import torch.nn.functional as F
+
+    w = st["patch_embed.proj.weight"]
+    p, d = w.shape[-1], w.shape[0]
+    t = F.conv2d(x, w, st["patch_embed.proj.bias"], stride=p)
+    b, _, h, wd = t.shape
+    t = torch.cat([st["cls_token"].expand(b, -1, -1), t.flatten(2).transpose(1, 2)], 1) + st["pos_embed"]
+    if registers:
+        t = torch.cat([t[:, :1], st["register_tokens"].expand(b, -1, -1), t[:, 1:]], 1)
+    depth = 1 + max(int(k.split(".")[1]) for k in st if k.startswith("blocks."))
+    for i in range(depth):
+        q = lambda n: st[f"blocks.{i}.{n}"]  # noqa: E731
+        y = F.layer_norm(t, (d,), q("norm1.weight"), q("norm1.bias"), 1e-6)
+        qkv = (y @ q("attn.qkv.weight").t() + q("attn.qkv.bias")).view(b, -1, 3, heads, d // heads)
+        qq, kk, vv = qkv.unbind(2)
+        att = torch.softmax(torch.einsum("bihc,bjhc->bhij", qq, kk) / (d // heads) ** 0.5, -1)
+        a = torch.einsum("bhij,bjhc->bihc", att, vv).reshape(b, -1, d)
+        t = t + (a @ q("attn.proj.weight").t() + q("attn.proj.bias")) * q("ls1.gamma")
+        y = F.layer_norm(t, (d,), q("norm2.weight"), q("norm2.bias"), 1e-6)
+        m = F.gelu(y @ q("mlp.fc1.weight").t() + q("mlp.fc1.bias")) @ q("mlp.fc2.weight").t() + q("mlp.fc2.bias")
+        t = t + m * q("ls2.gamma")
+    t = F.layer_norm(t, (d,), st["norm.weight"], st["norm.bias"], 1e-6)[:, 1 + registers:]
+    return t.transpose(1, 2).reshape(b, d, h, wd)
+
+
+@pytest.mark.parametrize("registers", [0, 4])
+def test_dinov2_vit_matches_a_direct_forward(registers):
+    from fsi2p.models.dinov2 import vit_from_state
+
+    st = _tiny_dinov2_state(registers=registers)
+    vit = vit_from_state(st)
+    x = torch.randn(2, 3, 56, 56, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        got = vit(x)
+    assert got.shape == (2, 64, 4, 4)
+    assert torch.allclose(got, _vit_reference(st, x, heads=1, registers=registers), atol=1e-5)
+    with torch.no_grad():  # another grid: the position embedding is resized, tokens follow the grid
+        assert vit(torch.randn(1, 3, 42, 70)).shape == (1, 64, 3, 5)
+
+
+def test_dinov2_encoder_is_frozen_zero_at_init_and_trains_its_projection(tmp_path):
+    from safetensors.torch import save_file
+
+    path = tmp_path / "dinov2_vits14.safetensors"
+    save_file(_tiny_dinov2_state(), str(path))
+    cfg = toy_named_config("baseline-cpu-small")
+    torch.manual_seed(0)
+    plain = build_model(cfg)
+    cfg.backbone.image_encoder = "dinov2"
+    cfg.backbone.dinov2_checkpoint = str(path)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    batch = toy_batch()
+    plain.eval(), model.eval()
+    with torch.no_grad():  # zero-initialised projection: exactly the ResNet-only model
+        a, b = plain(batch), model(batch)
+    assert torch.equal(a["img_feats_c"], b["img_feats_c"])
+    model.train()
+    assert not model.dino.vit.training  # frozen ViT stays in inference mode
+    out = model(batch)
+    model.compute_loss(batch, out)["loss"].backward()
+    assert all(p.grad is None for p in model.dino.vit.parameters())
+    assert model.dino.proj.weight.grad is not None and torch.isfinite(model.dino.proj.weight.grad).all()
+    assert model.dino.proj.weight.grad.abs().sum() > 0

@@ -55,11 +55,7 @@ class I2PModel(nn.Module):
         self.cfg = cfg
         self.depth_limit = depth_limit
         b, t, p = cfg.backbone, cfg.transformer, cfg.patches
-        if b.image_encoder == "dinov2":
-            from fsi2p.models.dinov2 import build_dinov2_encoder  # checks the local weights; ViT not built yet
-
-            build_dinov2_encoder(b)
-        elif b.image_encoder != "resnet":
+        if b.image_encoder not in ("resnet", "dinov2"):
             raise ValueError(f"image encoder {b.image_encoder!r} is not available in this build")
         self.image_backbone = ImageBackbone(b.image_in_channels, b.image_base_channels, b.image_out_channels)
         self.point_backbone = PointBackbone(b.point_in_channels, b.point_init_channels, b.point_out_channels,
@@ -71,6 +67,11 @@ class I2PModel(nn.Module):
         self.pyramid = FeaturePyramid(t.d_model, p.num_levels)
         self.level_sizes = FeaturePyramid.level_sizes(tuple(p.coarse_size), p.num_levels)
         self.interaction = build_interaction(cfg, self.level_sizes)
+        self.dino = None  # built last, so every other module's initialisation is the ResNet-only model's
+        if b.image_encoder == "dinov2":
+            from fsi2p.models.dinov2 import build_dinov2_encoder  # frozen ViT from local weights
+
+            self.dino = build_dinov2_encoder(b, image_coarse)
 
     # ------------------------------------------------------------------------------------------------ encoding
     def _image_patches(self, height: int, width: int, img_masks: Tensor, device: torch.device) -> ImagePatches:
@@ -98,6 +99,9 @@ class I2PModel(nn.Module):
         points = batch.points
 
         img_maps = self.image_backbone(image)
+        if self.dino is not None:  # DINOv2 patch tokens added to the 1/8 map (zero at initialisation)
+            img_maps = list(img_maps)
+            img_maps[-1] = img_maps[-1] + self.dino(image, tuple(img_maps[-1].shape[-2:]))
         pcd_maps = self.point_backbone(batch.feats, points, batch.neighbors, batch.subsampling, batch.upsampling)
 
         img_tokens, pcd_tokens = self.fusion(img_maps[-1], pcd_maps[-1], points[-1])

@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import statistics
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, type=Path, help="output path without suffix (.json and .md are written)")
     args = ap.parse_args(argv)
     rows = [run_row(r, args.eval, args.steps) for r in args.runs]
-    command = "python benchmarks/runs_table.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    command = "python benchmarks/runs_table.py " + " ".join(argv if argv is not None else sys.argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps({"command": command, "rows": rows}, indent=1) + "\n")
     text = markdown(rows, command)

@@ -16,7 +16,6 @@ clouds against depth, PnP-RANSAC on ground-truth matches.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import shutil
 from pathlib import Path
@@ -146,7 +145,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fsi2p.api import DEMO_CHECKPOINT, _png, figures, json_text
+    from fsi2p.api import DEMO_CHECKPOINT, _png, figures, json_text, write_outputs
     from fsi2p.viz import draw_overlay, panel
 
     if args.pairs < 1:
@@ -179,8 +178,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"[demo] figures of the most confident pair ({best['row']['image']}, score {res.score:.2f}): "
               f"matches.png (green: < 60 px from the ground-truth projection), overlay.png (cloud at the estimate); "
               f"demo.png: both beside the cloud at the ground-truth pose")
-    for name, data in files.items():
-        (out / name).write_bytes(data)
+    write_outputs(out, files)  # all at once, as `fsi2p register` writes its outputs
     print(f"[demo] wrote {', '.join(sorted(files))} to {out}")
     return 0
 

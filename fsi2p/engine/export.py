@@ -15,8 +15,7 @@ from pathlib import Path
 from fsi2p.errors import FsI2PError
 
 
-def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = False,
-                   extra: dict[str, str] | None = None) -> Path:
+def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = False) -> Path:
     """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``); returns ``dst``."""
     from fsi2p.engine import checkpoint as ckpt
     from fsi2p.engine.evaluate import find_weights
@@ -26,7 +25,6 @@ def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = 
     if half:
         state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
     meta = {"exported_from": str(weights), "dtype": "float16" if half else "as trained"}
-    meta.update(extra or {})
     return ckpt.save_weights(dst, state, cfg, extra=meta)
 
 

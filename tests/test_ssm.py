@@ -369,6 +369,25 @@ def test_fused_exp_and_softplus_accuracy(dtype: torch.dtype) -> None:
     assert ((torch.from_numpy(out[: xs.numel()]).double() - ref).abs() / ref).max() < 4 * eps
 
 
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+def test_fused_exp_inside_fastmath_kernel_stays_accurate() -> None:
+    """Inlined into a kernel compiled with the kernels' fast-math flags, exp keeps its accuracy (a rounding trick
+    that reassociation folds away once gave exp(x) = 2^round(x/ln2) there)."""
+    import numpy as np
+    from numba import njit
+
+    @njit(fastmath={"reassoc", "contract", "nsz"}, error_model="numpy")
+    def exp_fast(x, out):
+        for i in range(x.size):
+            out[i] = fused._exp(x[i])
+
+    x = np.concatenate([np.linspace(-87, 87, 20001), np.linspace(-6, 0, 6001)]).astype(np.float32)
+    out = np.empty_like(x)
+    exp_fast(x, out)
+    ref = np.exp(x.astype(np.float64))
+    assert (np.abs(out - ref) / ref).max() < 3 * np.finfo(np.float32).eps
+
+
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_nan_propagates(backend: str) -> None:
     """A NaN in the input must not be hidden by the kernels' range clamps: outputs from there on are NaN."""

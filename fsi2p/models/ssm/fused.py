@@ -2,16 +2,17 @@
 
 Forward, in parallel over (batch, channel): one pass over t keeps the state (N values) in a small buffer and
 writes only the outputs, the states at chunk boundaries (every T steps, (b, E, L/T, N)), the last state and — with
-a gate — the pre-gate output (b, E, L); when a backward will follow, also dt, softplus'(delta + bias) and
-sigmoid(z) (each (b, E, L)), so the backward runs no exp outside the recurrence. Nothing of size (L, E, N) is
+a gate and when a backward will follow — the pre-gate output, dt, softplus'(delta + bias) and sigmoid(z) (each
+(b, E, L)), so the backward runs no exp outside the recurrence. Nothing of size (L, E, N) is
 ever materialised. Kernels are compiled per state size N for N in :data:`SPECIALISED_N` (N a compile-time
 constant: the N loops become whole vectors), generic otherwise (:func:`kernels`).
 
-Backward, in parallel over (batch, group, channel tile): chunks are visited last to first; for each channel of the
-tile the chunk's states and decays are recomputed from its stored start state into (T+1, N) buffers, then the
-adjoint ``g_t = dy_t C_t + dA_{t+1} g_{t+1}`` runs back through the chunk. Per-channel sums (dA, D, delta_bias) are
-kept per batch and summed afterwards; dB/dC sum over the channels of a group, so each tile writes its own partial
-(L, N) buffer (no races, no atomics) that is summed afterwards.
+Backward, in parallel over (batch, group, channel tile): each pair of the tile's channels visits the chunks last to
+first; for each chunk the pair's states and decays are recomputed from the stored start states into (T+1, N)
+buffers, then the adjoint ``g_t = dy_t C_t + dA_{t+1} g_{t+1}`` runs back through the chunk for both channels at
+once. Channel pairs outside and chunks inside, so every (b, E, L) row is read as one backward stream. Per-channel
+sums (dA, D, delta_bias) are kept per batch and summed afterwards; dB/dC sum over the channels of a group, so each
+tile writes its own partial (L, N) buffer (no races, no atomics) that is summed afterwards.
 
 Parallelism: the forward kernel is ``nogil`` and runs on disjoint channel ranges from a small thread pool
 (``torch.get_num_threads()`` workers; numba's ``parallel=True`` doubled its compile time for nothing). The
@@ -19,11 +20,13 @@ backward is a numba ``prange`` over (batch, group, channel tile) jobs on numba's
 ``numba.set_num_threads``), because only a parfor body gets ``noalias`` arguments (see :func:`_bwd_kernel`).
 
 Speed: numba cannot vectorise ``math.exp`` without Intel SVML, and exp of (L, E, N) dominates the scan. ``_exp``
-below is our own vectorisable exp (Cody–Waite range reduction, Taylor polynomial, 2^k built by an integer
-bit-cast): < 1 ulp in fp32 and fp64 over the normal range (measured); ``_softplus`` (≤ 3 ulp) avoids log1p the
-same way. They are compiled without ``fastmath`` (so the range reduction is not re-associated away) and inlined
-by LLVM; the kernels use only ``reassoc/contract/nsz`` (no ``nnan``/``ninf``) so the N-sums vectorise, and
-``error_model="numpy"`` so divisions carry no ZeroDivisionError branch (which blocks vectorisation).
+below is our own vectorisable exp (Cody–Waite range reduction, a degree-6 minimax polynomial in fp32 / degree-13
+Taylor in fp64, 2^k built by an integer bit-cast): < 1 ulp in fp32 and fp64 over the normal range (measured);
+``_softplus`` (≤ 3 ulp) avoids log1p the same way. Inlined into the kernels they take the kernels' ``reassoc``
+flag, which may fold the two-part ln2 (measured ≤ 2.5 ulp in fp32 there, so no rounding trick that reassociation
+would undo is used). The kernels use only ``reassoc/contract/nsz`` (no ``nnan``/``ninf``) so the N-sums
+vectorise, and ``error_model="numpy"`` so divisions carry no ZeroDivisionError branch (which blocks
+vectorisation).
 
 numba is optional: without it :data:`AVAILABLE` is False and :func:`selective_scan_fused` raises FsI2PError.
 Kernels use ``cache=True``: the first call per dtype compiles (about 4-8 s on 2 vCPUs), later processes load them
@@ -99,12 +102,13 @@ if AVAILABLE:
         k = np.floor(x * np.float32(1.4426950408889634) + np.float32(0.5))
         r = x - k * np.float32(0.693359375)
         r = r - k * np.float32(-2.12194440e-4)
-        p = np.float32(1.0 / 5040.0)
-        p = p * r + np.float32(1.0 / 720.0)
-        p = p * r + np.float32(1.0 / 120.0)
-        p = p * r + np.float32(1.0 / 24.0)
-        p = p * r + np.float32(1.0 / 6.0)
-        p = p * r + np.float32(0.5)
+        # degree-6 minimax polynomial for exp on [-ln2/2, ln2/2] (our Remez fit, relative error 1.9e-9; the
+        # degree-7 Taylor polynomial it replaces needed one more FMA for 5e-9)
+        p = np.float32(0.0013836845755577087)
+        p = p * r + np.float32(0.008374815806746483)
+        p = p * r + np.float32(0.04166822507977486)
+        p = p * r + np.float32(0.16666419804096222)
+        p = p * r + np.float32(0.49999991059303284)
         p = p * r + np.float32(1.0)
         p = p * r + np.float32(1.0)
         return p * _i32_as_f32(np.int32((np.int32(k) + np.int32(127)) << np.int32(23)))  # NaN: p is NaN
@@ -203,7 +207,7 @@ if AVAILABLE:
                         last, keep, dts, sps, sgz):
             """u, delta, z, out: (b, E, L); A: (E, N); Bm, Cm: (b, G, L, N); Dv, bias: (E,); h0, last: (b, E, N);
             hs: (b, E, nc, N) chunk-start states; yz: (b, E, L) pre-gate output, kept for the gate's backward (only
-            written with z); dts, sps, sgz: (b, E, L) dt, softplus'(delta + bias) and sigmoid(z), written only when
+            written with z and ``keep``); dts, sps, sgz: (b, E, L) dt, softplus'(delta + bias) and sigmoid(z), written only when
             ``keep`` (a backward will follow) so the backward recomputes no per-step exp (sps only with softplus, sgz
             only with z); cst = [1] in the compute dtype
             (numba types literals as fp64).
@@ -266,21 +270,22 @@ if AVAILABLE:
                     ob = out[b, d, t0:t0 + tc]
                     if has_z:
                         zb = z[b, d, t0:t0 + tc]
-                        yzb = yz[b, d, t0:t0 + tc]
-                        for i in range(tc):
-                            ti = t0u + np.uint64(i)
-                            yzb[i] = yb[i] + Dd * ub[ti]
-                        if keep:
+                        if keep:  # the pre-gate output and sigmoid(z) are kept for the backward
+                            yzb = yz[b, d, t0:t0 + tc]
                             sgb = sgz[b, d, t0:t0 + tc]
                             for i in range(tc):
+                                ti = t0u + np.uint64(i)
+                                v = yb[i] + Dd * ub[ti]
+                                yzb[i] = v
                                 zt = zb[i]
                                 sg = _sigmoid(zt, one)
                                 sgb[i] = sg
-                                ob[i] = yzb[i] * zt * sg
+                                ob[i] = v * zt * sg
                         else:
                             for i in range(tc):
+                                ti = t0u + np.uint64(i)
                                 zt = zb[i]
-                                ob[i] = yzb[i] * zt * _sigmoid(zt, one)
+                                ob[i] = (yb[i] + Dd * ub[ti]) * zt * _sigmoid(zt, one)
                     else:
                         for i in range(tc):
                             ti = t0u + np.uint64(i)
@@ -332,14 +337,16 @@ if AVAILABLE:
                         dA_acc[job, k, n] = zero
                     sc_acc[job, k, 0] = zero
                     sc_acc[job, k, 1] = zero
-                for c in range(nc - 1, -1, -1):
-                    t0 = c * T
-                    # unsigned time index for the t-passes: numba wraps negative (signed) indices, and since LLVM
-                    # cannot prove t0 >= 0 in this reversed loop the t-passes would not vectorise (measured 3.5x)
-                    t0u = np.uint64(t0)
-                    tc = min(L, t0 + T) - t0
-                    for k0 in range(0, nd, 2):
-                        m = min(2, nd - k0)  # channels in this pass (2, or 1 for an odd tail)
+                # channel pairs outside, chunks inside: each pass streams its channels' (b, E, L) rows backwards
+                # (chunks outside read 256-byte pieces of 8 arrays at a page stride per channel: 1.15x slower)
+                for k0 in range(0, nd, 2):
+                    m = min(2, nd - k0)  # channels in this pass (2, or 1 for an odd tail)
+                    for c in range(nc - 1, -1, -1):
+                        t0 = c * T
+                        # unsigned time index for the t-passes: numba wraps negative (signed) indices, and since LLVM
+                        # cannot prove t0 >= 0 in this reversed loop the t-passes would not vectorise (measured 3.5x)
+                        t0u = np.uint64(t0)
+                        tc = min(L, t0 + T) - t0
                         for s in range(m):
                             d = d_lo + k0 + s
                             # t-passes over the chunk (vectorise over t): dt, dt·u, softplus', dy, dz — dt, softplus'
@@ -538,12 +545,14 @@ class _FusedScanFn(torch.autograd.Function):
         out = np.empty((nb, E, L), npdt)
         hs = np.empty((nb, E, nc, N), npdt)
         last = np.empty((nb, E, N), npdt)
-        yz = np.empty((nb, E, L) if z is not None else (1, 1, 1), npdt)
         keep = any(ctx.needs_input_grad)
         tiny = (1, 1, 1)
-        dts = np.empty((nb, E, L) if keep else tiny, npdt)
-        sps = np.empty((nb, E, L) if keep and softplus else tiny, npdt)
-        sgz = np.empty((nb, E, L) if keep and z is not None else tiny, npdt)
+
+        def kept(needed: bool) -> np.ndarray:  # (b, E, L), kept for the backward
+            return np.empty((nb, E, L) if needed else tiny, npdt)
+
+        gated = keep and z is not None
+        yz, dts, sps, sgz = kept(gated), kept(keep), kept(keep and softplus), kept(gated)
         fwd, _ = kernels(N)
         _run_jobs(
             fwd, nb * E,

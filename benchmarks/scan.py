@@ -290,10 +290,11 @@ def markdown(rep: dict) -> str:
         f"{rep['device']}{' (' + rep['gpu'] + ')' if rep['gpu'] else ''}. {m['cpus']} CPUs ({m['processor']}), "
         f"torch {m['torch']}, numba {m['numba']}. Load average at start / end: "
         f"{', '.join(f'{x:.1f}' for x in m['loadavg_start'])} / {', '.join(f'{x:.1f}' for x in m['loadavg_end'])} "
-        "— a shared VM (up to 8 jobs on 2 vCPUs), so wall times are noisy; each backend ran in its own process, "
-        "after one warm-up run per length. With 2 threads, torch's OpenMP workers compete with the other jobs "
-        "for the 2 vCPUs (its CPU time then far exceeds its 1-thread time for the same work), so the 1-thread "
-        "table is the like-for-like comparison here.",
+        "(on a shared VM wall times are noisy); each backend ran in its own process, after one warm-up run per "
+        "length. Each table gives both backends the same thread count. With 2 threads on 2 cores both use the "
+        "whole machine — the comparison to read on a quiet machine; when other jobs share the cores, torch's "
+        "OpenMP workers wait for them (its CPU time then far exceeds its 1-thread time for the same work) and "
+        "the 1-thread table is the like-for-like one.",
     ]
     for n, part in rep["threads"].items():
         res, rat = part["results"], part["ratios"]

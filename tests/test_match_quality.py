@@ -1,0 +1,61 @@
+"""benchmarks/match_quality.py on a constructed evaluation folder with known right / wrong matches."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "match_quality.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("match_quality", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
+
+
+def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bool) -> None:
+    """Points 2 m in front of an identity camera; pixel i is shifted by offsets_px[i] from its true projection."""
+    K = np.array([[200.0, 0, 128], [0, 200.0, 96], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.0, 0.0]  # cloud -> camera: a 10 cm shift, so the GT transform is not the identity
+    n = len(offsets_px)
+    pts = np.stack([np.linspace(-0.5, 0.5, n), np.linspace(-0.3, 0.3, n), np.full(n, 2.0)], 1)
+    cam = pts + T[:3, 3]
+    pix = (cam @ K.T)[:, :2] / cam[:, 2:] + np.array(offsets_px)[:, None] * [1.0, 0.0]
+    metrics = {"ir": 0.0, "rmse": 0.05 if rr else 0.7, "rr": rr}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, corr_points=pts, corr_pixels=pix, T_gt=T, K=K, inliers=np.array(inliers),
+             metrics=np.array(json.dumps(metrics)))
+
+
+def test_counts_right_matches_and_inliers(tmp_path):
+    mq = _load()
+    ev = tmp_path / "eval"
+    # pair a: 3 right (0, 2, 7.9 px), 2 wrong (8.1, 30 px); RANSAC kept one right and one wrong; failed
+    _write_pair(ev / "pairs" / "s1" / "a.npz", [0.0, 2.0, 7.9, 8.1, 30.0], [True, False, False, False, True], False)
+    # pair b: 2 right, both inliers; registered
+    _write_pair(ev / "pairs" / "s1" / "b.npz", [0.5, 1.0], [True, True], True)
+    res = mq.analyse(ev, px=8.0, min_right=2)
+    rows = {r["pair"]: r for r in res["pairs"]}
+    assert (rows["s1/a"]["right"], rows["s1/a"]["inliers"], rows["s1/a"]["inliers_right"]) == (3, 2, 1)
+    assert (rows["s1/b"]["right"], rows["s1/b"]["inliers_right"], rows["s1/b"]["success"]) == (2, 2, True)
+    s = res["summary"]
+    assert s["pairs_with_many_right"] == 2 and s["registered"] == 1 and s["registered_among_many_right"] == 1
+    assert abs(s["inliers_right_fraction_among_many_right"] - 0.75) < 1e-12  # mean of 1/2 and 2/2
+    assert s["max_right"] == 3
+
+
+def test_writes_json_and_markdown(tmp_path):
+    mq = _load()
+    ev = tmp_path / "eval"
+    _write_pair(ev / "pairs" / "s1" / "a.npz", [0.0, 20.0], [True, True], False)
+    out = tmp_path / "res" / "mq"
+    assert mq.main(["--evals", str(ev), "--out", str(out), "--min-right", "1"]) == 0
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["results"][0]["summary"]["median_right"] == 1
+    assert "| 1 | 2 | 1 |" in out.with_suffix(".md").read_text()

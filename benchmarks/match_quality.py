@@ -9,7 +9,8 @@ are roughly right. Evaluations are compared side by side in one table (e.g. the 
         --out benchmarks/results/match-quality
 
 A pair with many roughly-right matches that still fails (RMSE ≥ the RR threshold) points at imprecise or
-clustered matches, i.e. the fine level, rather than at coarse matching. Writes JSON + Markdown (``--out`` stem).
+clustered matches, i.e. the fine level, rather than at coarse matching; when the failed estimate is supported by
+more matches than the ground-truth pose, the errors are systematic and no RANSAC search would find the GT pose. Writes JSON + Markdown (``--out`` stem).
 """
 
 from __future__ import annotations
@@ -36,11 +37,13 @@ def pair_row(path: Path, px: float) -> dict[str, Any]:
     """One pair's counts from its npz (as written by ``fsi2p eval``)."""
     d = np.load(path)
     ok = roughly_right(d["corr_points"], d["corr_pixels"], d["T_gt"], d["K"], px)
+    by_est = roughly_right(d["corr_points"], d["corr_pixels"], d["T_est"], d["K"], px)  # the estimate's support
     inl = d["inliers"].astype(bool) if d["inliers"].size else np.zeros(len(ok), bool)
     m = json.loads(str(d["metrics"]))
     rmse = m.get("rmse")
     return {"pair": f"{path.parent.name}/{path.stem}", "matches": int(len(ok)), "right": int(ok.sum()),
-            "inliers": int(inl.sum()), "inliers_right": int((inl & ok).sum()), "ir": float(m.get("ir", 0.0)),
+            "inliers": int(inl.sum()), "inliers_right": int((inl & ok).sum()), "support_estimate": int(by_est.sum()),
+            "ir": float(m.get("ir", 0.0)),
             "rmse": float("nan") if rmse is None else float(rmse), "success": bool(m.get("rr", False))}
 
 
@@ -56,6 +59,10 @@ def summarise(rows: list[dict[str, Any]], min_right: int) -> dict[str, Any]:
         "registered": sum(r["success"] for r in rows),
         "registered_among_many_right": sum(r["success"] for r in many),
         "inliers_right_fraction_among_many_right": float(np.mean(frac)) if frac else float("nan"),
+        # failed pairs whose (wrong) estimate explains more matches within px than the GT pose: the matches' errors
+        # are systematic, so a better RANSAC search would not help
+        "failed_many_right_estimate_explains_more": sum(not r["success"] and r["support_estimate"] > r["right"]
+                                                        for r in many),
         "max_right": max((r["right"] for r in rows), default=0),
     }
 
@@ -73,14 +80,15 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
              f"'right' = the GT projection of the matched point is within {px:g} px of the matched pixel; "
              f"'many right' = at least {min_right} right matches in a pair.", "",
              "| eval | pairs | median matches | median right | mean right fraction | pairs with many right | "
-             "registered (of them) | right share of RANSAC inliers (many-right pairs) | max right |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "registered (of them) | right share of RANSAC inliers (many-right pairs) | failed many-right pairs "
+             "whose estimate explains more matches than the GT pose | max right |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         s = r["summary"]
         lines.append(f"| {r['eval']} | {s['pairs']} | {s['median_matches']:g} | {s['median_right']:g} | "
                      f"{s['mean_right_fraction']:.3f} | {s['pairs_with_many_right']} | {s['registered']} "
                      f"({s['registered_among_many_right']}) | {s['inliers_right_fraction_among_many_right']:.2f} | "
-                     f"{s['max_right']} |")
+                     f"{s['failed_many_right_estimate_explains_more']} | {s['max_right']} |")
     return "\n".join(lines) + "\n"
 
 

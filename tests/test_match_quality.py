@@ -29,7 +29,9 @@ def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bo
     pix = (cam @ K.T)[:, :2] / cam[:, 2:] + np.array(offsets_px)[:, None] * [1.0, 0.0]
     metrics = {"ir": 0.0, "rmse": 0.05 if rr else 0.7, "rr": rr}
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, corr_points=pts, corr_pixels=pix, T_gt=T, K=K, inliers=np.array(inliers),
+    T_est = T.copy()
+    T_est[:3, 3] += [0.0, 0.3, 0.0]  # a wrong estimate: 30 px off in v, so it supports none of the matches
+    np.savez(path, corr_points=pts, corr_pixels=pix, T_gt=T, T_est=T_est, K=K, inliers=np.array(inliers),
              metrics=np.array(json.dumps(metrics)))
 
 
@@ -48,6 +50,7 @@ def test_counts_right_matches_and_inliers(tmp_path):
     assert s["pairs_with_many_right"] == 2 and s["registered"] == 1 and s["registered_among_many_right"] == 1
     assert abs(s["inliers_right_fraction_among_many_right"] - 0.75) < 1e-12  # mean of 1/2 and 2/2
     assert s["max_right"] == 3
+    assert rows["s1/a"]["support_estimate"] == 0 and s["failed_many_right_estimate_explains_more"] == 0
 
 
 def test_writes_json_and_markdown(tmp_path):
@@ -59,3 +62,25 @@ def test_writes_json_and_markdown(tmp_path):
     data = json.loads(out.with_suffix(".json").read_text())
     assert data["results"][0]["summary"]["median_right"] == 1
     assert "| 1 | 2 | 1 |" in out.with_suffix(".md").read_text()
+
+
+def test_flags_failures_that_the_estimate_explains_better(tmp_path):
+    """A failed pair whose wrong estimate is supported by more matches than the GT pose is counted."""
+    mq = _load()
+    ev = tmp_path / "eval"
+    path = ev / "pairs" / "s1" / "a.npz"
+    _write_pair(path, [0.0, 1.0, 30.0, 40.0], [True] * 4, False)  # GT pose supports 2 of the 4 matches
+    d = dict(np.load(path))
+    cam_est = d["corr_points"] + d["T_gt"][:3, 3] + [0.0, 0.05, 0.0]  # the estimate: 5 px off in v for all
+    d["corr_pixels"][2:] = (cam_est[2:] @ d["K"].T)[:, :2] / cam_est[2:, 2:]  # make it explain matches 2, 3 exactly
+    d["T_est"] = d["T_gt"].copy()
+    d["T_est"][:3, 3] += [0.0, 0.05, 0.0]
+    np.savez(path, **d)
+    row = mq.analyse(ev, px=8.0, min_right=2)["pairs"][0]
+    assert (row["right"], row["support_estimate"]) == (4, 4)  # 5 px: both poses explain all four -> not "more"
+    assert mq.analyse(ev, px=3.0, min_right=2)["summary"]["failed_many_right_estimate_explains_more"] == 0
+    d["corr_pixels"][:2, 1] += 5.0  # matches 0, 1 now sit on the estimate's projection too
+    np.savez(path, **d)
+    res = mq.analyse(ev, px=3.0, min_right=0)
+    assert (res["pairs"][0]["right"], res["pairs"][0]["support_estimate"]) == (0, 4)
+    assert res["summary"]["failed_many_right_estimate_explains_more"] == 1

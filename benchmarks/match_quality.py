@@ -10,7 +10,8 @@ are roughly right. Evaluations are compared side by side in one table (e.g. the 
 
 A pair with many roughly-right matches that still fails (RMSE ≥ the RR threshold) points at imprecise or
 clustered matches, i.e. the fine level, rather than at coarse matching; when the failed estimate is supported by
-more matches than the ground-truth pose, the errors are systematic and no RANSAC search would find the GT pose. Writes JSON + Markdown (``--out`` stem).
+more matches than the ground-truth pose, the errors are systematic and no RANSAC search would find the GT pose.
+Writes JSON + Markdown (``--out`` stem; ``--per-pair`` adds every pair's counts to the JSON).
 """
 
 from __future__ import annotations
@@ -98,8 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--px", type=float, default=8.0, help="pixel radius of a 'right' match (default 8)")
     ap.add_argument("--min-right", type=int, default=20, help="right matches that make a pair 'many right'")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "match-quality")
+    ap.add_argument("--per-pair", action="store_true", help="also write every pair's counts into the JSON")
     args = ap.parse_args(argv)
     results = [analyse(e, args.px, args.min_right) for e in args.evals]
+    if not args.per_pair:
+        results = [{k: v for k, v in r.items() if k != "pairs"} for r in results]
     command = "python benchmarks/match_quality.py " + " ".join(sys.argv[1:] if argv is None else argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps({"command": command, "px": args.px,

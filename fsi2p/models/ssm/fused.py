@@ -207,9 +207,9 @@ if AVAILABLE:
                         last, keep, dts, sps, sgz):
             """u, delta, z, out: (b, E, L); A: (E, N); Bm, Cm: (b, G, L, N); Dv, bias: (E,); h0, last: (b, E, N);
             hs: (b, E, nc, N) chunk-start states; yz: (b, E, L) pre-gate output, kept for the gate's backward (only
-            written with z and ``keep``); dts, sps, sgz: (b, E, L) dt, softplus'(delta + bias) and sigmoid(z), written only when
-            ``keep`` (a backward will follow) so the backward recomputes no per-step exp (sps only with softplus, sgz
-            only with z); cst = [1] in the compute dtype
+            written with z and ``keep``); dts, sps, sgz: (b, E, L) dt, softplus'(delta + bias) and sigmoid(z),
+            written only when ``keep`` (a backward will follow) so the backward recomputes no per-step exp (sps only
+            with softplus, sgz only with z); cst = [1] in the compute dtype
             (numba types literals as fp64).
             Flags are runtime arguments so each dtype compiles once. Per chunk: a pre-pass over t (dt, dt·u), the
             sequential pass (vectorised over n), a post-pass (skip, gate) — the t-passes vectorise over t."""

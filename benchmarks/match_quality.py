@@ -25,13 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from fsi2p.geometry import se3
+from fsi2p.geometry.camera import project
+
 
 def roughly_right(points: np.ndarray, pixels: np.ndarray, T_gt: np.ndarray, K: np.ndarray, px: float) -> np.ndarray:
     """points (M, 3) cloud frame, pixels (M, 2) (u, v) -> (M,) bool: the GT projection of the point is within px."""
-    cam = points @ T_gt[:3, :3].T + T_gt[:3, 3]
-    z = cam[:, 2]
-    proj = (cam @ K.T)[:, :2] / np.where(z > 1e-9, z, 1.0)[:, None]
-    return (z > 1e-9) & (np.linalg.norm(proj - pixels, axis=1) < px)
+    cam = se3.apply(T_gt, points)
+    return (cam[:, 2] > 1e-9) & (np.linalg.norm(project(cam, K) - pixels, axis=1) < px)
 
 
 def pair_row(path: Path, px: float) -> dict[str, Any]:

@@ -83,7 +83,8 @@ def to_dict(record: Any) -> dict[str, Any]:
 class Batch:
     """What the model consumes; built only by ``fsi2p.data.collate``. Batch size is 1 (as the baseline).
 
-    image: (1, C, H, W) float32, C = 1 (grayscale, the baseline) or 3 (RGB); zero-mean per image.
+    image: (1, C, H, W) float32, C = 1 (grayscale, the baseline) or 3 (RGB); [0, 1] minus its mean (zero-mean).
+    image_mean: (1,) float32, the mean removed from ``image`` (None = 0, i.e. ``image`` is absolute [0, 1]).
     K: (3, 3) float32 intrinsics at the image's (possibly resized) resolution.
     depth: (1, H, W) float32 metres (0 = invalid) or None (inference without depth).
     transform: (4, 4) float32 cloud -> camera, or None when unknown.
@@ -105,6 +106,7 @@ class Batch:
     feats: Any
     depth: Any = None
     transform: Any = None
+    image_mean: Any = None
     corr_pixels: Any = None
     corr_indices: Any = None
     meta: dict[str, Any] = field(default_factory=dict)

@@ -6,6 +6,7 @@ the plain block, causality of the Sweep scan, every Table-2 config and layer typ
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -412,3 +413,32 @@ def test_dinov2_encoder_is_frozen_zero_at_init_and_trains_its_projection(tmp_pat
     assert all(p.grad is None for p in model.dino.vit.parameters())
     assert model.dino.proj.weight.grad is not None and torch.isfinite(model.dino.proj.weight.grad).all()
     assert model.dino.proj.weight.grad.abs().sum() > 0
+
+
+def test_dinov2_sees_the_absolute_imagenet_normalised_image(tmp_path):
+    """The collate removes the image's mean (the baseline's convention); the ViT must get it back: a constant
+    grey image of value g reaches the ViT as (g - mean_c) / std_c per channel, not as 0."""
+    from safetensors.torch import save_file
+
+    from fsi2p.data.collate import image_tensor
+    from fsi2p.models.dinov2 import IMAGENET_MEAN, IMAGENET_STD
+
+    image, mean = image_tensor(np.full((32, 48, 3), 153, np.uint8))  # Y = 0.6 for grey pixels
+    assert abs(mean - 0.6) < 1e-6 and image.abs().max() < 1e-6
+    path = tmp_path / "dinov2_vits14.safetensors"
+    save_file(_tiny_dinov2_state(), str(path))
+    cfg = toy_named_config("baseline-cpu-small")
+    cfg.backbone.image_encoder = "dinov2"
+    cfg.backbone.dinov2_checkpoint = str(path)
+    model = build_model(cfg).eval()
+    seen = []
+    model.dino.vit.register_forward_pre_hook(lambda m, args: seen.append(args[0]))
+    batch = toy_batch()
+    with torch.no_grad():
+        model(batch)
+    x = seen[0]
+    raw = batch.image + batch.image_mean.view(-1, 1, 1, 1)  # what the ViT input must come from
+    assert float(batch.image.mean()) == pytest.approx(0.0, abs=1e-5) and float(batch.image_mean) > 0.05
+    for c in range(3):  # interpolation keeps the mean; ImageNet statistics per channel
+        expect = (float(raw.mean()) - IMAGENET_MEAN[c]) / IMAGENET_STD[c]
+        assert float(x[0, c].mean()) == pytest.approx(expect, abs=2e-3)

@@ -130,16 +130,19 @@ class CollateConfig:
     neighbor_backend: str = "auto"  # "auto" (numba if it imports) | "scipy" | "numba" (~3x less CPU, same arrays)
 
 
-def image_tensor(image: np.ndarray, grayscale: bool = True) -> torch.Tensor:
-    """(H, W, 3) uint8 RGB -> (1, C, H, W) float32 in [0, 1] minus its mean; C = 1 (Y = .2125R+.7154G+.0721B) or 3."""
+def image_tensor(image: np.ndarray, grayscale: bool = True) -> tuple[torch.Tensor, float]:
+    """(H, W, 3) uint8 RGB -> ((1, C, H, W) float32 in [0, 1] minus its mean, that mean); C = 1
+    (Y = .2125R+.7154G+.0721B) or 3. The mean travels in the Batch so encoders that need absolute intensities
+    (the frozen DINOv2 ViT's ImageNet normalisation) can add it back."""
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3:
         raise FsI2PError(f"image must be (H, W, 3) RGB, got shape {img.shape}")
     x = img.astype(np.float64) / 255.0
     if grayscale:
         x = (x @ np.asarray(GRAY_WEIGHTS))[:, :, None]
-    x = x - x.mean()  # one mean over all channels, as the baseline subtracts image.mean()
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1), dtype=np.float32)).unsqueeze(0)
+    mean = float(x.mean())
+    x = x - mean  # one mean over all channels, as the baseline subtracts image.mean()
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1), dtype=np.float32)).unsqueeze(0), mean
 
 
 def _long(x: np.ndarray) -> torch.Tensor:
@@ -172,8 +175,10 @@ def collate(pairs: list[Pair], cfg: CollateConfig) -> Batch:
     meta.update(scene=pair.scene, image_id=pair.image_id, cloud_id=pair.cloud_id, overlap=float(pair.overlap))
     meta.setdefault("files", {})
     points = [torch.from_numpy(p) for p in pyr["points"]]
+    image, image_mean = image_tensor(pair.image, cfg.grayscale)
     return Batch(
-        image=image_tensor(pair.image, cfg.grayscale),
+        image=image,
+        image_mean=torch.tensor([image_mean], dtype=torch.float32),
         K=torch.from_numpy(np.asarray(pair.K, dtype=np.float32).copy()),
         points=points,
         neighbors=[_long(x) for x in pyr["neighbors"]],

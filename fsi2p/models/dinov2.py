@@ -143,8 +143,9 @@ def vit_from_state(state: dict[str, Tensor]) -> DinoViT:
 
 
 class DinoFeatures(nn.Module):
-    """Frozen DINOv2 ViT + zero-initialised 1×1 projection: image (B, C, H, W) in [0, 1] (grey or RGB) and a
-    coarse grid (h, w) -> (B, out_channels, h, w), added by the model to the ResNet-FPN's 1/8 map."""
+    """Frozen DINOv2 ViT + zero-initialised 1×1 projection: image (B, C, H, W) in absolute [0, 1] (grey or RGB;
+    the model adds back the mean the collate removed) and a coarse grid (h, w) -> (B, out_channels, h, w), added
+    by the model to the ResNet-FPN's 1/8 map. The ViT sees ImageNet-normalised RGB, as it was trained."""
 
     def __init__(self, vit: DinoViT, out_channels: int):
         super().__init__()

@@ -101,7 +101,8 @@ class I2PModel(nn.Module):
         img_maps = self.image_backbone(image)
         if self.dino is not None:  # DINOv2 patch tokens added to the 1/8 map (zero at initialisation)
             img_maps = list(img_maps)
-            img_maps[-1] = img_maps[-1] + self.dino(image, tuple(img_maps[-1].shape[-2:]))
+            absolute = image if batch.image_mean is None else image + batch.image_mean.view(-1, 1, 1, 1)
+            img_maps[-1] = img_maps[-1] + self.dino(absolute, tuple(img_maps[-1].shape[-2:]))
         pcd_maps = self.point_backbone(batch.feats, points, batch.neighbors, batch.subsampling, batch.upsampling)
 
         img_tokens, pcd_tokens = self.fusion(img_maps[-1], pcd_maps[-1], points[-1])

@@ -157,6 +157,20 @@ def test_node_correspondences_match_loop_reference(seed):
     assert total > 5  # the scene really has overlapping patches
 
 
+def test_candidate_pixel_box_prune_is_exact_and_prunes(monkeypatch):
+    """The pixel-box test drops sphere candidates, and the result equals both the unpruned run and the loop."""
+    levels, (pp, px, pm, pnm) = _random_scene(0)
+    ip, ix, im, inm = levels[0]
+    pruned = P._candidate_pairs(ip, ix, im, pp, px, pm, inm, pnm, 0.05, 3.0)[0].numel()
+    fast = P.node_correspondences(ip, ix, im, pp, px, pm, inm, pnm, r3d=0.05, r2d=3.0)
+    everything = lambda pix, m: (torch.full_like(pix[:, 0], -float("inf")), torch.full_like(pix[:, 0], float("inf")))  # noqa: E731
+    monkeypatch.setattr(P, "_pixel_boxes", everything)
+    spheres = P._candidate_pairs(ip, ix, im, pp, px, pm, inm, pnm, 0.05, 3.0)[0].numel()
+    slow = P.node_correspondences(ip, ix, im, pp, px, pm, inm, pnm, r3d=0.05, r2d=3.0)
+    assert pruned < spheres
+    assert fast[0].numel() > 0 and all(torch.equal(a, b) for a, b in zip(fast, slow))
+
+
 def _plane_case(hole_rows: int = 0, pixel_shift: float = 0.0):
     """One 10x20 image patch of a plane z=2 (0.1 m per pixel); one point patch covering u in [10, 30)."""
     h, w = 10, 20

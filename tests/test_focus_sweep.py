@@ -416,8 +416,8 @@ def test_dinov2_encoder_is_frozen_zero_at_init_and_trains_its_projection(tmp_pat
 
 
 def test_dinov2_sees_the_absolute_imagenet_normalised_image(tmp_path):
-    """The collate removes the image's mean (the baseline's convention); the ViT must get it back: a constant
-    grey image of value g reaches the ViT as (g - mean_c) / std_c per channel, not as 0."""
+    """The collate removes the image's mean (the baseline's convention) and keeps it in the Batch; the ViT must
+    see the absolute image, ImageNet-normalised: channel means (raw - mean_c) / std_c, not (0 - mean_c) / std_c."""
     from safetensors.torch import save_file
 
     from fsi2p.data.collate import image_tensor

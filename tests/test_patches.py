@@ -163,7 +163,9 @@ def test_candidate_pixel_box_prune_is_exact_and_prunes(monkeypatch):
     ip, ix, im, inm = levels[0]
     pruned = P._candidate_pairs(ip, ix, im, pp, px, pm, inm, pnm, 0.05, 3.0)[0].numel()
     fast = P.node_correspondences(ip, ix, im, pp, px, pm, inm, pnm, r3d=0.05, r2d=3.0)
-    everything = lambda pix, m: (torch.full_like(pix[:, 0], -float("inf")), torch.full_like(pix[:, 0], float("inf")))  # noqa: E731
+    def everything(pix, masks):  # boxes spanning the whole plane: the sphere test alone
+        return torch.full_like(pix[:, 0], -float("inf")), torch.full_like(pix[:, 0], float("inf"))
+
     monkeypatch.setattr(P, "_pixel_boxes", everything)
     spheres = P._candidate_pairs(ip, ix, im, pp, px, pm, inm, pnm, 0.05, 3.0)[0].numel()
     slow = P.node_correspondences(ip, ix, im, pp, px, pm, inm, pnm, r3d=0.05, r2d=3.0)

@@ -158,11 +158,13 @@ def test_node_correspondences_match_loop_reference(seed):
 
 
 def test_candidate_pixel_box_prune_is_exact_and_prunes(monkeypatch):
-    """The pixel-box test drops sphere candidates, and the result equals both the unpruned run and the loop."""
+    """The pixel-box test drops sphere candidates and the result equals the unpruned run's (the loop reference is
+    compared in test_node_correspondences_match_loop_reference)."""
     levels, (pp, px, pm, pnm) = _random_scene(0)
     ip, ix, im, inm = levels[0]
     pruned = P._candidate_pairs(ip, ix, im, pp, px, pm, inm, pnm, 0.05, 3.0)[0].numel()
     fast = P.node_correspondences(ip, ix, im, pp, px, pm, inm, pnm, r3d=0.05, r2d=3.0)
+
     def everything(pix, masks):  # boxes spanning the whole plane: the sphere test alone
         return torch.full_like(pix[:, 0], -float("inf")), torch.full_like(pix[:, 0], float("inf"))
 

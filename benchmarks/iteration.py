@@ -1,6 +1,8 @@
 """Seconds per training iteration and per inference for model configs, side by side in one run.
 
     python benchmarks/iteration.py --data PREPARED [--configs baseline-cpu-small baseline-7scenes] [--repeats 3]
+    python benchmarks/iteration.py --data PREPARED --configs baseline-cpu-small \
+        'baseline-cpu-small+data.image_size=[96,128]+model.patches.coarse_size=[12,16]'   # a variant beside it
 
 Each config runs on the same prepared pairs (resized to the config's image size; ``train_max_points`` points for
 training, ``test_max_points`` for inference — the paper-size run uses 20 000). A training iteration is forward +
@@ -30,6 +32,12 @@ from fsi2p.models.layers import count_parameters
 from fsi2p.models.model import build_model
 
 PAPER_POINTS = 20000
+
+
+def parse_spec(spec: str) -> tuple[str, list[str]]:
+    """``NAME[+key=value+...]`` -> (config name, overrides): variants of one config side by side in one run."""
+    name, *overrides = spec.split("+")
+    return name, overrides
 
 
 def bench_config(name: str, data: str, repeats: int, overrides: list[str]) -> dict:
@@ -76,11 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args(argv)
     rows = []
-    for name in args.configs:
+    for spec in args.configs:
+        name, extra = parse_spec(spec)
         paper = "cpu-small" not in name
         overrides = ["data.image_size=[480,640]", f"data.train_max_points={PAPER_POINTS}",
                      f"data.test_max_points={PAPER_POINTS}"] if paper else []
-        row = bench_config(name, args.data, 1 if paper else args.repeats, overrides)
+        row = bench_config(name, args.data, 1 if paper else args.repeats, overrides + extra)
+        row["label"] = spec
         rows.append(row)
         print(json.dumps(row), flush=True)
     base = rows[0]
@@ -95,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
              "| config | image | points | params | collate (s) | train iter (s) | inference (s) | vs first |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['config']} | {r['image_size'][0]}x{r['image_size'][1]} | {r['points']} | "
+        lines.append(f"| {r['label']} | {r['image_size'][0]}x{r['image_size'][1]} | {r['points']} | "
                      f"{r['parameters'] / 1e6:.2f} M | {r['collate_s']:.3f} | {r['train_iteration_s']:.2f} | "
                      f"{r['inference_s']:.2f} | {r['train_iteration_s'] / base['train_iteration_s']:.1f}x |")
     (out / "iteration.md").write_text("\n".join(lines) + "\n")

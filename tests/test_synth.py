@@ -336,7 +336,7 @@ def test_benchmark_preset_splits(tmp_path, monkeypatch, capsys):
 
 def test_real_benchmark_preset_is_fixed():
     b = S.BENCHMARK
-    assert b["synth_version"] == S.SYNTH_VERSION == 2
+    assert b["synth_version"] == S.SYNTH_VERSION == 3
     assert b["format"] == "7scenes" and b["height"] % 24 == 0 and b["width"] % 32 == 0
     splits = b["train_scenes"] + b["val_scenes"] + b["test_scenes"]
     assert sorted(splits) == list(range(b["scenes"]))  # disjoint, covering every room

@@ -27,18 +27,20 @@ defaults. 7scenes splits: by default a scene's last sequence is in TestSplit.txt
 (ValSplit.txt empty); frame numbers start at 0 in every sequence.
 
 Benchmark preset (``fsi2p synth --preset benchmark``, :data:`BENCHMARK`, version :data:`SYNTH_VERSION`): seed
-20250101, 7scenes layout, 20 rooms synth_00 … synth_19, each with two sequences seq-01, seq-02 of 150 frames at
+20250101, 7scenes layout, 60 rooms synth_00 … synth_59, each with two sequences seq-01, seq-02 of 150 frames at
 320x240 (fx=fy=292.5, cx=159.75, cy=119.75), with the sensor model on. The splits are whole rooms, so no test
 room is ever seen in training:
 
     train  synth_00 … synth_04,  TrainSplit.txt = sequence1, sequence2; ValSplit.txt, TestSplit.txt empty
-           synth_08 … synth_19
+           synth_08 … synth_59
     val    synth_05              ValSplit.txt   = sequence1, sequence2; TrainSplit.txt, TestSplit.txt empty
     test   synth_06, synth_07    TestSplit.txt  = sequence1, sequence2; TrainSplit.txt, ValSplit.txt empty
 
 ``benchmark.json`` (= ``synth.json``) lists the same under "splits". Output is byte-identical for the same arguments
 with the same numpy/OpenCV versions, whatever ``--workers``. Version 1 had only rooms 0-7 (five training rooms);
-its validation loss rose after three epochs while the training loss fell, so version 2 adds twelve training rooms.
+its validation loss rose after three epochs while the training loss fell, so version 2 added twelve training rooms
+(20 rooms). On version 2 the training fine recall kept rising (0.08 at 4.4 k steps, 0.25 at 10.7 k) while the
+validation one stalled at 0.065, so version 3 adds forty more (57 training rooms); validation and test are unchanged.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ from fsi2p.data.io import write_depth, write_image
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import intrinsics, scale_intrinsics
 
-SYNTH_VERSION = 2  # 2: 20 rooms (12 more training rooms); rooms 0-7 and the val/test split as in 1
+SYNTH_VERSION = 3  # 3: 60 rooms (40 more training rooms); 2: 20 rooms; rooms 0-19 and the val/test split as in 2
 
 FORMATS = ("7scenes", "rgbdv2")
 BASE_SIZE = (480, 640)  # (height, width) the default intrinsics belong to
@@ -76,15 +78,15 @@ BENCHMARK = {
     "synth_version": SYNTH_VERSION,
     "format": "7scenes",
     "seed": 20250101,
-    "scenes": 20,
+    "scenes": 60,
     "sequences": 2,
     "frames_per_sequence": 150,
     "height": 240,
     "width": 320,
     "noise": True,
-    # disjoint rooms: train scenes 0-4 and 8-19, validation scene 5, test scenes 6-7 (all sequences of each).
-    # Rooms are seeded by index, so version 1's eight rooms (train 0-4 only) are rendered byte-identically.
-    "train_scenes": [0, 1, 2, 3, 4] + list(range(8, 20)),
+    # disjoint rooms: train scenes 0-4 and 8-59, validation scene 5, test scenes 6-7 (all sequences of each).
+    # Rooms are seeded by index, so the rooms of versions 1 and 2 (0-7, 0-19) are rendered byte-identically.
+    "train_scenes": [0, 1, 2, 3, 4] + list(range(8, 60)),
     "val_scenes": [5],
     "test_scenes": [6, 7],
 }

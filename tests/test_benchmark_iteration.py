@@ -2,23 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+from bench_scripts import load_benchmark
 
 from fsi2p.config import apply_overrides, load_config
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "iteration.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("iteration_bench", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
-
 
 def test_spec_names_a_config_and_its_overrides():
-    mod = _load()
+    mod = load_benchmark("iteration")
     assert mod.parse_spec("baseline-cpu-small") == ("baseline-cpu-small", [])
     name, over = mod.parse_spec("baseline-cpu-small+data.image_size=[96,128]+model.patches.coarse_size=[12,16]")
     assert name == "baseline-cpu-small" and over == ["data.image_size=[96,128]", "model.patches.coarse_size=[12,16]"]

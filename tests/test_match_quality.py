@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "match_quality.py"
+from bench_scripts import load_benchmark
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("match_quality", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
+    return load_benchmark("match_quality")
 
 
 def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bool) -> None:

@@ -10,10 +10,6 @@ import numpy as np
 from bench_scripts import load_benchmark
 
 
-def _load():
-    return load_benchmark("match_quality")
-
-
 def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bool) -> None:
     """Points 2 m in front of an identity camera; pixel i is shifted by offsets_px[i] from its true projection."""
     K = np.array([[200.0, 0, 128], [0, 200.0, 96], [0, 0, 1]])
@@ -32,7 +28,7 @@ def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bo
 
 
 def test_counts_right_matches_and_inliers(tmp_path):
-    mq = _load()
+    mq = load_benchmark("match_quality")
     ev = tmp_path / "eval"
     # pair a: 3 right (0, 2, 7.9 px), 2 wrong (8.1, 30 px); RANSAC kept one right and one wrong; failed
     _write_pair(ev / "pairs" / "s1" / "a.npz", [0.0, 2.0, 7.9, 8.1, 30.0], [True, False, False, False, True], False)
@@ -50,7 +46,7 @@ def test_counts_right_matches_and_inliers(tmp_path):
 
 
 def test_writes_json_and_markdown(tmp_path):
-    mq = _load()
+    mq = load_benchmark("match_quality")
     ev = tmp_path / "eval"
     _write_pair(ev / "pairs" / "s1" / "a.npz", [0.0, 20.0], [True, True], False)
     out = tmp_path / "res" / "mq"
@@ -62,7 +58,7 @@ def test_writes_json_and_markdown(tmp_path):
 
 def test_flags_failures_that_the_estimate_explains_better(tmp_path):
     """A failed pair whose wrong estimate is supported by more matches than the GT pose is counted."""
-    mq = _load()
+    mq = load_benchmark("match_quality")
     ev = tmp_path / "eval"
     path = ev / "pairs" / "s1" / "a.npz"
     _write_pair(path, [0.0, 1.0, 30.0, 40.0], [True] * 4, False)  # GT pose supports 2 of the 4 matches

@@ -7,6 +7,7 @@ import torch
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry import camera
 from fsi2p.models import patches as P
+from fsi2p.models.layers import gather_padded
 
 
 def _K(fx=50.0, fy=55.0, cx=15.5, cy=11.5):
@@ -23,7 +24,7 @@ def test_back_project_matches_numpy_and_render_inverts_it():
     depth[3, 5] = 0.0
     depth[7, 9] = float("nan")
     K = _K()
-    pts, mask = P.back_project(depth, K, depth_limit=6.0)
+    pts, mask = camera.back_project(depth, K, depth_limit=6.0)
     assert pts.shape == (h, w, 3) and mask.shape == (h, w)
     ref_pts, ref_mask = camera.back_project(depth.numpy(), K.numpy(), depth_limit=6.0)
     assert np.array_equal(mask.numpy(), ref_mask)
@@ -122,7 +123,7 @@ def _random_scene(seed):
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
     depth = 2.0 + 0.3 * torch.sin(u / 5.0) + 0.2 * torch.cos(v / 4.0)
     depth[torch.rand(h, w, generator=g) < 0.15] = 0.0  # holes
-    img_points, img_masks = P.back_project(depth, K)
+    img_points, img_masks = camera.back_project(depth, K)
     # cloud: samples of a slightly larger region of the same surface, in the camera frame, jittered
     su = torch.rand(600, generator=g, dtype=torch.float64) * 40 - 4
     sv = torch.rand(600, generator=g, dtype=torch.float64) * 30 - 3
@@ -132,7 +133,7 @@ def _random_scene(seed):
     nodes = pts[torch.randperm(600, generator=g)[:25]]
     knn_idx, knn_msk, node_msk = P.point_to_node_partition(pts, nodes, point_limit=32)
     pcd_pix = P.render(pts, K)
-    pcd = (P.gather_padded(pts, knn_idx, 1e10), P.gather_padded(pcd_pix, knn_idx, 1e10), knn_msk, node_msk)
+    pcd = (gather_padded(pts, knn_idx, 1e10), gather_padded(pcd_pix, knn_idx, 1e10), knn_msk, node_msk)
     grid = P.pixel_grid(h, w, dtype=torch.float64)
     levels = []
     for gh, gw, stride in [(4, 4, 2), (2, 2, 2)]:
@@ -181,7 +182,7 @@ def _plane_case(hole_rows: int = 0, pixel_shift: float = 0.0):
     K = torch.tensor([[20.0, 0, 0], [0, 20.0, 0], [0, 0, 1]], dtype=torch.float64)
     depth = torch.full((h, w), 2.0, dtype=torch.float64)
     depth[:hole_rows] = 0.0
-    img_points, img_masks = P.back_project(depth, K)
+    img_points, img_masks = camera.back_project(depth, K)
     grid = P.pixel_grid(h, w, dtype=torch.float64)
     pidx = P.patchify(h, w, 1, 1, stride=1)
     ip, ix, im, inm = P.gather_image_patches(img_points, grid, img_masks, pidx)

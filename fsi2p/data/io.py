@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
 import cv2
 import numpy as np
 
+from fsi2p.atomic import atomic_path  # noqa: F401 - the data layer's writers use it
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import validate_intrinsics
 
@@ -132,33 +132,6 @@ def load_cloud_npy(path: str | os.PathLike) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise FsI2PError(f"{p}: cloud must be (N, 3), got {pts.shape}")
     return np.ascontiguousarray(pts[:, :3], dtype=np.float32)
-
-
-def atomic_path(path: str | os.PathLike):
-    """Context manager yielding a temporary path beside ``path``; renamed onto it only on success."""
-    import contextlib
-
-    @contextlib.contextmanager
-    def _ctx():
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=target.parent)
-        os.close(fd)
-        try:
-            yield Path(tmp)
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give normal permissions
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-
-    return _ctx()
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:

@@ -30,6 +30,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from fsi2p import __version__
+from fsi2p.atomic import atomic_path, fsync_dir, replace_folder, write_bytes
 from fsi2p.config import Config, config_from_json, config_to_dict, config_to_json
 from fsi2p.errors import FsI2PError
 
@@ -44,31 +45,6 @@ CONFIG_KEY = "fsi2p.config"
 
 # --------------------------------------------------------------------------------------------------------------------
 # Small file helpers
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    _fsync_file(tmp)
-    os.replace(tmp, path)
 
 
 def _cpu_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -99,10 +75,8 @@ def save_weights(path: str | os.PathLike, model: nn.Module | dict[str, torch.Ten
     metadata = {"format": WEIGHTS_FORMAT, "fsi2p.version": __version__, CONFIG_KEY: config_to_json(cfg)}
     for k, v in (extra or {}).items():
         metadata[str(k)] = str(v)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(_cpu_tensors(state), str(tmp), metadata=metadata)
-    _fsync_file(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, fsync=True) as tmp:
+        save_file(_cpu_tensors(state), str(tmp), metadata=metadata)
     return path
 
 
@@ -271,10 +245,8 @@ def restore_rng_state(state: dict[str, torch.Tensor], device: torch.device | Non
 def write_rng_file(directory: str | os.PathLike, rank: int, device: torch.device | None = None) -> None:
     """Each rank writes its own RNG states into the (temporary) checkpoint folder."""
     path = Path(directory) / RNG_FILE.format(rank=rank)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(capture_rng_state(device), str(tmp))
-    _fsync_file(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, fsync=True) as tmp:
+        save_file(capture_rng_state(device), str(tmp))
 
 
 def write_checkpoint_files(directory: str | os.PathLike, *, model: nn.Module, cfg: Config,
@@ -296,26 +268,15 @@ def write_checkpoint_files(directory: str | os.PathLike, *, model: nn.Module, cf
     if scheduler is not None:
         state["scheduler"] = _jsonable(scheduler.state_dict(), "scheduler state")
         state["scheduler_class"] = type(scheduler).__name__
-    tmp = directory / f".{STATE_TENSORS_FILE}.tmp"
-    save_file(_cpu_tensors(tensors), str(tmp), metadata={"format": STATE_FORMAT})
-    _fsync_file(tmp)
-    os.replace(tmp, directory / STATE_TENSORS_FILE)
-    _atomic_write_bytes(directory / STATE_FILE, json.dumps(state, indent=1).encode())
-    _fsync_dir(directory)
+    with atomic_path(directory / STATE_TENSORS_FILE, fsync=True) as tmp:
+        save_file(_cpu_tensors(tensors), str(tmp), metadata={"format": STATE_FORMAT})
+    write_bytes(directory / STATE_FILE, json.dumps(state, indent=1).encode(), fsync=True)
+    fsync_dir(directory)
 
 
 def commit_directory(tmp: str | os.PathLike, target: str | os.PathLike) -> Path:
     """Rename the finished folder ``tmp`` onto ``target`` (replacing it) so that a complete one always exists."""
-    tmp, target = Path(tmp), Path(target)
-    old = target.with_name(f".old-{target.name}")
-    if old.exists():
-        shutil.rmtree(old)
-    if target.exists():
-        os.replace(target, old)
-    os.replace(tmp, target)
-    _fsync_dir(target.parent)
-    shutil.rmtree(old, ignore_errors=True)
-    return target
+    return replace_folder(tmp, target)
 
 
 def copy_directory(src: str | os.PathLike, dst: str | os.PathLike) -> None:

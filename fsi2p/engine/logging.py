@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from fsi2p.atomic import atomic_path, write_bytes
+
 FIXED_COLUMNS = ["split", "step", "epoch", "lr", "sec_per_iter"]
 
 
@@ -104,13 +106,11 @@ class MetricsLogger:
             self._writer.flush()
 
     def _rewrite(self) -> None:
-        tmp = self.csv_path.with_name(".metrics.csv.tmp")
-        with open(tmp, "w", newline="") as f:
+        with atomic_path(self.csv_path) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(self.columns)
             for r in self.rows:
                 w.writerow([_fmt(r.get(c)) for c in self.columns])
-        os.replace(tmp, self.csv_path)
 
     def plot(self) -> None:
         if self.enabled and self.rows:
@@ -225,7 +225,5 @@ def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike, columns: in
     path = Path(path)
     ok, buf = cv2.imencode(".png", image)
     if ok:
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, path)
+        write_bytes(path, buf.tobytes())
     return path

@@ -9,11 +9,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from fsi2p.atomic import write_text
 from fsi2p.geometry import metrics
 
 # (row label, summary key, scale, decimals) for the main table.
@@ -71,8 +71,8 @@ def write_report(summary: dict[str, Any], out_dir: str | os.PathLike, *, title: 
     payload = {"title": title, "settings": {**settings, "versions": library_versions()}, "summary": summary}
     json_path = out / "metrics.json"
     md_path = out / "metrics.md"
-    _atomic_write_text(json_path, json.dumps(_json_safe(payload), indent=2, allow_nan=False) + "\n")
-    _atomic_write_text(md_path, render_markdown(summary, title=title, settings=payload["settings"]))
+    write_text(json_path, json.dumps(_json_safe(payload), indent=2, allow_nan=False) + "\n")
+    write_text(md_path, render_markdown(summary, title=title, settings=payload["settings"]))
     return json_path, md_path
 
 
@@ -121,17 +121,3 @@ def _json_safe(obj: Any) -> Any:
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path`` and rename it on success (geometry must not import data)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; a report should be readable like any other output
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)

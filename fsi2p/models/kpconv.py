@@ -23,7 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from fsi2p.models.layers import GroupNormPackMode, leaky_relu
+from fsi2p.models.layers import GroupNormPackMode, gather_padded, leaky_relu, pad_rows
 
 # Unit-scale kernel points of KPConv's ``k_015_center_3D.ply`` (centre + 14 points at radius ~0.661), copied as
 # numbers from the spec so that no .ply reader is needed.
@@ -64,15 +64,6 @@ def init_kernel_points(radius: float, kernel_size: int = 15, noise: float = 0.01
     return (radius * (base + eps) @ rot).float()
 
 
-def gather_padded(x: Tensor, indices: Tensor, pad_value: float = 0.0) -> Tensor:
-    """Rows of ``x`` with one extra padding row appended, so the shadow index ``len(x)`` reads ``pad_value``.
-
-    x: (N, C); indices: (M, H) int64 in [0, N]. Returns (M, H, C).
-    """
-    padded = torch.cat([x, x.new_full((1, x.shape[1]), pad_value)], dim=0)
-    return padded.index_select(0, indices.reshape(-1)).view(*indices.shape, x.shape[1])
-
-
 def kpconv(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbor_indices: Tensor, kernel_points: Tensor,
            weights: Tensor, sigma: float, bias: Tensor | None = None, inf: float = 1e6) -> Tensor:
     """Rigid KPConv with linear kernel correlation, vectorised.
@@ -92,7 +83,7 @@ def kpconv(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbor_indices
     w = torch.clamp(1.0 - dist / sigma, min=0.0)
     weighted = torch.bmm(w, gather_padded(s_feats, neighbor_indices))  # (M, K, H) x (M, H, Cin) -> (M, K, Cin)
     out = weighted.reshape(m, k * c_in) @ weights.reshape(k * c_in, c_out)  # (M, Cout)
-    feat_sums = torch.cat([s_feats.sum(dim=1), s_feats.new_zeros(1)])[neighbor_indices]  # (M, H)
+    feat_sums = pad_rows(s_feats.sum(dim=1))[neighbor_indices]  # (M, H)
     num = (feat_sums > 0).sum(dim=1).clamp(min=1)  # (M,)
     out = out / num.unsqueeze(1).to(out.dtype)
     if bias is not None:
@@ -211,7 +202,7 @@ def local_maxpool(s_feats: Tensor, neighbor_indices: Tensor, fast: bool | None =
     """
     if not _use_embedding_bag(s_feats, fast):
         return gather_padded(s_feats, neighbor_indices).max(dim=1).values
-    padded = torch.cat([s_feats, s_feats.new_zeros(1, s_feats.shape[1])], dim=0)
+    padded = pad_rows(s_feats)
     return F.embedding_bag(neighbor_indices, padded, mode="max")
 
 
@@ -278,7 +269,7 @@ def knn_interpolate(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighbo
     w = w / (w.sum(dim=1, keepdim=True) + eps)
     if not _use_embedding_bag(s_feats, fast):
         return (gather_padded(s_feats, idx) * w.unsqueeze(-1)).sum(dim=1)
-    padded = torch.cat([s_feats, s_feats.new_zeros(1, s_feats.shape[1])], dim=0)
+    padded = pad_rows(s_feats)
     return F.embedding_bag(idx, padded, mode="sum", per_sample_weights=w.to(padded.dtype))
 
 

@@ -17,6 +17,28 @@ import torch.nn.functional as F
 from torch import Tensor
 
 LEAKY_SLOPE = 0.2
+DEFAULT_MAX_ELEMENTS = 1 << 24  # elements of one chunked temporary (patch-pair GT, fine matching)
+
+
+def pad_rows(values: Tensor, pad_value: float = 0.0) -> Tensor:
+    """``values`` (N, *C) with one padding row appended: index N is the "shadow" neighbour / padded patch member."""
+    return torch.cat([values, values.new_full((1, *values.shape[1:]), pad_value)], dim=0)
+
+
+def gather_padded(values: Tensor, indices: Tensor, pad_value: float = 0.0) -> Tensor:
+    """``values`` (N, *C) at ``indices`` (*I) in [0, N], where N reads ``pad_value``; returns (*I, *C).
+
+    The baseline pads point patches with point 1e10, pixel 1e10 and feature 0, and KPConv neighbourhoods with a
+    far point and a zero feature. ``index_select`` keeps the backward a single scatter-add.
+    """
+    padded = pad_rows(values, pad_value)
+    return padded.index_select(0, indices.reshape(-1)).view(*indices.shape, *values.shape[1:])
+
+
+def unit_distance(similarity: Tensor, eps: float = 1e-8) -> Tensor:
+    """Distance of unit vectors from their cosine ``s``: ``sqrt(max(2 - 2 s, 0) + eps)`` (the reference's formula,
+    the eps keeping the gradient finite at s = 1)."""
+    return torch.sqrt((2.0 - 2.0 * similarity).clamp(min=0.0) + eps)
 
 
 def group_norm_groups(channels: int) -> int:

@@ -11,6 +11,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from fsi2p.models.layers import unit_distance
+
 
 def circle_loss(
     distances: Tensor,
@@ -118,7 +120,7 @@ def coarse_loss_from_similarity(
     log_scale: float = 40.0,
 ) -> Tensor:
     """:func:`coarse_loss` on a given (M, N) cosine-similarity matrix (FS-I2P's HTS max-over-levels score map)."""
-    dist = torch.sqrt((2.0 - 2.0 * similarity).clamp(min=0.0) + 1e-8)
+    dist = unit_distance(similarity)
     min_ov = torch.zeros_like(dist)
     max_ov = torch.zeros_like(dist)
     r_i = ratio_img.to(dist.dtype)

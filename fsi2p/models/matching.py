@@ -9,7 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-DEFAULT_MAX_ELEMENTS = 1 << 24  # elements of one (B, Ki, Kc) similarity chunk in fine matching
+from fsi2p.models.layers import DEFAULT_MAX_ELEMENTS, pad_rows, unit_distance
+
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -167,7 +168,7 @@ def batch_mutual_topk_select_ref(
 
 def feature_distance(x: Tensor, y: Tensor, eps: float = 1e-8) -> Tensor:
     """(M, N) distance of L2-normalised features, ``sqrt(max(2 - 2 x.y, 0) + eps)`` (the reference's formula)."""
-    return torch.sqrt((2.0 - 2.0 * (x @ y.T)).clamp(min=0.0) + eps)
+    return unit_distance(x @ y.T, eps)
 
 
 def coarse_matching(
@@ -220,7 +221,7 @@ def coarse_matching_scores(
     img_valid = torch.nonzero(img_masks).squeeze(1)
     pcd_valid = torch.nonzero(pcd_masks).squeeze(1)
     sub = similarity[img_valid][:, pcd_valid]
-    dist = torch.sqrt((2.0 - 2.0 * sub).clamp(min=0.0) + 1e-8)
+    dist = unit_distance(sub)
     if dist.numel() == 0:
         empty = torch.zeros(0, dtype=torch.long, device=similarity.device)
         return empty, empty, dist.new_zeros(0)
@@ -296,7 +297,7 @@ def fine_matching(
         pixel_flat_idx (C,), point_idx (C,) long; scores (C,) = raw cosine ``f_img . f_pcd`` (as the reference).
     """
     n = pcd_feats_f.shape[0]
-    padded = torch.cat([pcd_feats_f, torch.zeros_like(pcd_feats_f[:1])], dim=0)
+    padded = pad_rows(pcd_feats_f)
     p, ki = img_node_pixel_indices.shape
     kc = pcd_node_point_indices.shape[1]
     chunk = max(1, max_elements // max(1, ki * kc))

@@ -13,9 +13,9 @@ import torch
 from torch import Tensor
 
 from fsi2p.errors import FsI2PError
+from fsi2p.models.layers import DEFAULT_MAX_ELEMENTS
 
 # Default number of elements one chunk of a dense distance tensor may hold (~64 MiB in float32).
-DEFAULT_MAX_ELEMENTS = 1 << 24
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -34,31 +34,6 @@ def pixel_grid(height: int, width: int, device=None, dtype: torch.dtype = torch.
         torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij"
     )
     return torch.stack([u, v], dim=-1)
-
-
-def back_project(depth: Tensor, K, depth_limit: float | None = 6.0) -> tuple[Tensor, Tensor]:
-    """Back-project a depth map to camera-frame points (spec §3.1, torch version: exact integer pixel rows).
-
-    Args:
-        depth: (H, W) depth in metres, 0 = invalid.
-        K: (3, 3) intrinsics.
-        depth_limit: depths above it are set to 0 (invalid), as the reference's ``z > 6 -> 0``.
-
-    Returns:
-        points (H, W, 3) camera frame, (0, 0, 0) where invalid; mask (H, W) bool, ``z > 0``.
-    """
-    if depth.dim() != 2:
-        raise FsI2PError(f"depth must be (H, W), got shape {tuple(depth.shape)}")
-    depth = depth if depth.is_floating_point() else depth.float()
-    K = _as_tensor_like(K, depth)
-    z = torch.where(torch.isfinite(depth), depth, torch.zeros_like(depth))
-    if depth_limit is not None:
-        z = torch.where(z > depth_limit, torch.zeros_like(z), z)
-    grid = pixel_grid(depth.shape[0], depth.shape[1], device=depth.device, dtype=depth.dtype)
-    x = (grid[..., 0] - K[0, 2]) * z / K[0, 0]
-    y = (grid[..., 1] - K[1, 2]) * z / K[1, 1]
-    mask = z > 0
-    return torch.stack([x, y, z], dim=-1), mask
 
 
 def render(points: Tensor, K, eps: float = 1e-8) -> Tensor:
@@ -175,15 +150,6 @@ def point_to_node_partition_ref(
     sizes = torch.tensor([len(mem) for mem in members])
     idx = idx.to(points.device)
     return idx, idx < n, ((sizes > 0) & (sizes > min_node_size)).to(points.device)
-
-
-def gather_padded(values: Tensor, indices: Tensor, pad_value: float) -> Tensor:
-    """``values`` (N, *C) gathered at ``indices`` (*I) where index N means padding -> (*I, *C).
-
-    The reference pads point patches with point 1e10, pixel 1e10 and feature 0.
-    """
-    pad = torch.full_like(values[:1], pad_value)
-    return torch.cat([values, pad], dim=0)[indices]
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -59,7 +59,7 @@ from torch import nn
 from fsi2p.config import Config
 from fsi2p.data.clouds import check_cloud
 from fsi2p.errors import FsI2PError
-from fsi2p.geometry.camera import validate_intrinsics
+from fsi2p.geometry.camera import scaled_radius, validate_intrinsics
 from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.records import Correspondences, Pair
 
@@ -315,6 +315,10 @@ class Registrator:
         K = validate_intrinsics(K, name="K")
         pts = check_cloud(cloud, "cloud")
         h, w = img.shape[:2]
+        gh, gw = self.cfg.model.patches.coarse_size
+        if h < gh or w < gw:  # upsampled to the model's size it would still "register": refuse instead
+            raise FsI2PError(f"image is {w}x{h} px, smaller than the model's {gw}x{gh} patch grid (one pixel per "
+                             f"coarse patch at least)")
         dep = None if depth is None else check_depth(depth, (h, w))
         size = model_image_size(self.cfg, h, w)
         img_m, dep_m, K_m = resize_view(img, dep, K, size)
@@ -345,7 +349,7 @@ class Registrator:
         ``image``. depth: (H, W) metres aligned with ``image`` (0 = invalid) or None. pnp: "poselib" | "opencv".
         seed: PnP RANSAC seed and the cloud subsampling seed; same inputs + seed give the same result.
         """
-        from fsi2p.engine.evaluate import _seeded
+        from fsi2p.engine.train import seeded
         from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, \
             solve_correspondences
         from fsi2p.engine.train import derive_seed
@@ -355,7 +359,7 @@ class Registrator:
         start = time.perf_counter()
         batch, info = self.prepare(image, cloud, K, depth, seed=seed)
         t_pre = time.perf_counter() - start
-        with _seeded(derive_seed(int(seed), 0xA91), self.device):  # a sampling model stays a function of the seed
+        with seeded(derive_seed(int(seed), 0xA91), self.device):  # a sampling model stays a function of the seed
             outputs, t_model = run_model(self.model, batch, (*CORRESPONDENCE_OUTPUTS, "corr_point_indices"))
         corr = select_correspondences(outputs, None, cloud=batch.points[0])
         if "corr_point_indices" in outputs:
@@ -369,7 +373,8 @@ class Registrator:
             rows = rows[order]
         e = self.cfg.eval
         reg = solve_correspondences(corr, info["K_model"], pnp_backend=pnp, iterations=e.pnp_iterations,
-                                    reprojection_error=e.reprojection_error, confidence=e.confidence, seed=seed)
+                                    reprojection_error=scaled_radius(e.reprojection_error, batch.pixel_scale),
+                                    confidence=e.confidence, seed=seed)
         pixels = map_pixels_back(corr.pixels, info["model_size"], info["input_size"])
         timings = {"preprocess": t_pre, "model": t_model, "pnp": float(reg.timings.get("pnp", math.nan)),
                    "total": time.perf_counter() - start}

@@ -54,7 +54,10 @@ class DataConfig:
     num_stages: int = 4
     radius_factor: float = 2.5  # stage-0 neighbour radius = voxel_size * radius_factor
     neighbor_limits: list[int] | None = None  # per stage; None = calibrate on the train set, then stored here
-    gt_radius_2d: float = 8.0  # pixels, ground-truth correspondence radius
+    gt_radius_2d: float = 8.0  # pixels at pixel_reference_width, ground-truth correspondence radius
+    # Every pixel radius (data.gt_radius_2d, model.loss.*_radius_2d, eval.reprojection_error) is given at this image
+    # width and scaled by W / pixel_reference_width at the width the model runs at; null = used as given at any size.
+    pixel_reference_width: float | None = 640.0
     gt_radius_3d: float = 0.0375  # metres
     num_workers: int = 8
 
@@ -118,6 +121,8 @@ class LossConfig:
     coarse_negative_optimal: float = 1.4
     coarse_scale: float = 40.0  # lambda
     coarse_positive_overlap: float = 0.3
+    coarse_radius_3d: float = 0.0375  # bilateral-overlap radii of the coarse ground truth (reference 3.6)
+    coarse_radius_2d: float = 8.0  # pixels at data.pixel_reference_width
     coarse_negative_overlap: float = 0.2
     fine_positive_margin: float = 0.1
     fine_negative_margin: float = 1.4
@@ -188,8 +193,10 @@ class TrainConfig:
     max_iterations: int | None = None  # optimizer steps; when set it replaces ``epochs`` as the stopping rule
     lr: float = 1e-4  # per process; DDP averages gradients, the LR is NOT scaled by the world size
     weight_decay: float = 1e-6
-    lr_step: int = 1  # StepLR step size, in epochs
+    lr_step: int = 1  # decay step size, in epochs (lr_schedule=epoch) or optimizer steps (lr_schedule=iteration)
     lr_gamma: float = 0.95
+    lr_schedule: Literal["epoch", "iteration"] = "epoch"  # epoch = the reference's StepLR; iteration = per step
+    warmup_iterations: int = 0  # linear warm-up from lr / warmup_iterations over the first optimizer steps
     grad_accumulation: int = 1  # micro-batches per optimizer step (per process)
     grad_clip_norm: float | None = None
     seed: int = 7351
@@ -493,14 +500,9 @@ def load_config(path_or_name: str | os.PathLike) -> Config:
 
 def save_config(cfg: Config, path: str | os.PathLike) -> None:
     """Write ``cfg`` as YAML (atomic), readable back with :func:`load_config`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(config_to_yaml(cfg))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    from fsi2p.atomic import write_text
+
+    write_text(path, config_to_yaml(cfg))
 
 
 class _Dumper(yaml.SafeDumper):
@@ -641,6 +643,11 @@ def validate_config(cfg: Config) -> None:
     positive("train.lr", t.lr)
     positive("train.lr_step", t.lr_step)
     positive("train.lr_gamma", t.lr_gamma)
+    if t.lr_schedule not in ("epoch", "iteration"):
+        raise FsI2PError(f"train.lr_schedule must be 'epoch' or 'iteration', got {t.lr_schedule!r}")
+    if t.warmup_iterations < 0:
+        raise FsI2PError(f"train.warmup_iterations must be >= 0, got {t.warmup_iterations}")
+    positive("data.pixel_reference_width", d.pixel_reference_width, allow_none=True)
     positive("train.grad_accumulation", t.grad_accumulation)
     positive("train.grad_clip_norm", t.grad_clip_norm, allow_none=True)
     positive("train.log_every", t.log_every)

@@ -1,9 +1,16 @@
 """``fsi2p demo``: a self-contained run on a fresh machine, nothing downloaded.
 
-Renders two small synthetic rooms (never seen in training: the benchmark's rooms come from another seed), prepares
-image/cloud pairs from them exactly as from a raw 7-Scenes download, and registers each pair with the shipped
-checkpoint (``fsi2p/assets/demo.safetensors``, FS-I2P ``fsi2p-cpu-small`` trained on the synthetic benchmark; how
-it was trained: ``fsi2p/assets/demo.json``). Prints RRE / RTE / RMSE per pair, writes ``demo.json`` and, for the
+Renders synthetic frames that match the protocol the shipped checkpoint was trained for, prepares image/cloud pairs
+from them exactly as from a raw 7-Scenes download, and registers each pair with the shipped checkpoint
+(``fsi2p/assets/demo.safetensors``; how it was trained, on what and its test metrics: ``fsi2p/assets/demo.json``,
+whose ``protocol`` picks the frames):
+
+- ``seen-rooms`` (the 7-Scenes protocol): the test sequence (5) of rooms ``synth_00`` and ``synth_01`` of the
+  seen-rooms benchmark (``fsi2p synth --preset seen-rooms``): rooms the model was trained in, views it never saw. The
+  pairs are exactly that benchmark's test pairs of those rooms.
+- ``unseen-rooms`` (RGB-D V2-like): two rooms no model was trained in (seed ``--seed``).
+
+``--protocol`` overrides the card. Prints RRE / RTE / RMSE per pair, writes ``demo.json`` and, for the
 pair the model is most confident about (its own inlier ratio, not the ground truth), ``matches.png`` (green: within
 60 px of the ground-truth projection), ``overlay.png`` (the cloud projected with the estimate) and ``demo.png``
 (both, beside the cloud projected with the ground-truth pose).
@@ -26,9 +33,38 @@ import numpy as np
 from fsi2p.errors import FsI2PError
 
 DEMO_ROOMS = 2
-DEMO_FRAMES = 50  # per room, one sequence
-FRAMES_PER_FRAGMENT = 10
+DEMO_FRAMES = 50  # per room, one sequence (unseen-rooms protocol)
+FRAMES_PER_FRAGMENT = 10  # unseen rooms; the seen-rooms protocol uses the benchmark's own preparation
 SPLITS = ("train", "val", "test")
+PROTOCOLS = {
+    "seen-rooms": "seen rooms, unseen sequences (7-Scenes protocol): test sequence 5 of seen-rooms benchmark rooms "
+                  "synth_00 and synth_01, views the model never saw of rooms it was trained in",
+    "unseen-rooms": "unseen rooms (RGB-D V2-like): two rooms no model was trained in",
+}
+SEEN_ROOMS_PREPARE = {"frames_per_fragment": 25, "min_overlap": 0.3}  # as docs/results.md prepares the benchmark
+
+
+def card_protocol(checkpoint: str | None) -> str:
+    """The protocol of the shipped model's card (``unseen-rooms`` for another checkpoint or an old card)."""
+    from fsi2p.api import DEMO_CHECKPOINT
+
+    card = DEMO_CHECKPOINT.with_suffix(".json")
+    if checkpoint is not None or not card.is_file():
+        return "unseen-rooms"
+    import json
+
+    return str(json.loads(card.read_text()).get("protocol", "unseen-rooms"))
+
+
+def render_seen_rooms_test(raw: Path, rooms: int = DEMO_ROOMS) -> None:
+    """Test sequence of the first ``rooms`` rooms of the seen-rooms preset, byte-identical to the preset's."""
+    from fsi2p.data.synth import SEEN_ROOMS as P
+    from fsi2p.data.synth import generate
+
+    (test_sequence,) = P["test_sequences"]
+    generate(raw, fmt=P["format"], scenes=rooms, frames=P["frames_per_sequence"], seed=P["seed"],
+             height=P["height"], width=P["width"], sequences=1, first_sequence=test_sequence, noise=P["noise"],
+             progress=False)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pairs", type=int, default=8, help="pairs to register (default 8)")
     parser.add_argument("--check", action="store_true", help="only check the ground truth (no model)")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda, auto")
+    parser.add_argument("--protocol", choices=tuple(PROTOCOLS), default=None,
+                        help="which synthetic frames to register (default: the shipped model's card)")
 
 
 def _out_folder(out: Path) -> None:
@@ -58,16 +96,21 @@ def _prepare(args: argparse.Namespace, out: Path) -> Path:
     from fsi2p.data.synth import generate
 
     raw = out / "raw"
-    if args.data is None:
-        print(f"[demo] rendering {DEMO_ROOMS} synthetic rooms (240x320, seed {args.seed}) into {raw}")
-        generate(raw, fmt="7scenes", scenes=DEMO_ROOMS, frames=DEMO_FRAMES, seed=args.seed, height=240, width=320,
-                 sequences=1, progress=False)
-    else:
+    options = {"frames_per_fragment": FRAMES_PER_FRAGMENT, "min_overlap": 0.3}
+    if args.data is not None:
         raw = Path(args.data)
         if not raw.is_dir():
             raise FsI2PError(f"--data {raw}: not a folder")
-    print(f"[demo] preparing fragments and pairs from {raw} ({FRAMES_PER_FRAGMENT} frames per fragment)")
-    prepare("7scenes", raw, out / "prepared", frames_per_fragment=FRAMES_PER_FRAGMENT, min_overlap=0.3)
+    elif args.protocol == "seen-rooms":
+        print(f"[demo] protocol: {PROTOCOLS['seen-rooms']}; rendering them into {raw}")
+        render_seen_rooms_test(raw)
+        options = dict(SEEN_ROOMS_PREPARE)
+    else:
+        print(f"[demo] protocol: {PROTOCOLS['unseen-rooms']}; rendering them (240x320, seed {args.seed}) into {raw}")
+        generate(raw, fmt="7scenes", scenes=DEMO_ROOMS, frames=DEMO_FRAMES, seed=args.seed, height=240, width=320,
+                 sequences=1, progress=False)
+    print(f"[demo] preparing fragments and pairs from {raw} ({options['frames_per_fragment']} frames per fragment)")
+    prepare("7scenes", raw, out / "prepared", **options)
     return out / "prepared"
 
 
@@ -153,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
     have_model = args.checkpoint is not None or DEMO_CHECKPOINT.is_file()
     if args.checkpoint is not None and not Path(args.checkpoint).exists():
         raise FsI2PError(f"--checkpoint {args.checkpoint}: no such file or folder")
+    if args.protocol is None:
+        args.protocol = card_protocol(args.checkpoint)
     out = Path(args.out)
     _out_folder(out)
     prepared = _prepare(args, out)
@@ -167,7 +212,8 @@ def run(args: argparse.Namespace) -> int:
           f"pairs: RRE {_fmt(s['median_rre_deg_registered'], 2)} deg, RTE {_fmt(s['median_rte_m_registered'], 3)} m; "
           f"{s['median_seconds']:.2f} s per pair")
     files = {"demo.json": json_text({"checkpoint": reg.source, "config": reg.cfg.name, "pnp": args.pnp,
-                                     "data": args.data or "synthetic", "seed": args.seed, "summary": s,
+                                     "data": args.data or "synthetic", "seed": args.seed,
+                                     "protocol": None if args.data else args.protocol, "summary": s,
                                      "pairs": rows}).encode()}
     if best is not None:
         pair, res = best["pair"], best["result"]

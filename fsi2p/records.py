@@ -94,6 +94,7 @@ class Batch:
     upsampling: 3 of (N_i, k_{i+1}) int64 into stage i+1, padded with N_{i+1}.
     feats: (N_0, 1) float32 ones (the baseline's input point feature).
     corr_pixels: (C, 2) int64 (u, v) / corr_indices: (C,) int64 into stage 0, ground-truth correspondences or None.
+    pixel_scale: factor for pixel radii given at the reference width (W / data.pixel_reference_width).
     meta: scene / ids / file names, never tensors the model needs.
     """
 
@@ -109,6 +110,7 @@ class Batch:
     image_mean: Any = None
     corr_pixels: Any = None
     corr_indices: Any = None
+    pixel_scale: float = 1.0
     meta: dict[str, Any] = field(default_factory=dict)
 
     def to(self, device: Any) -> "Batch":

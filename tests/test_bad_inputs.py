@@ -76,6 +76,13 @@ def _write(path: Path, data: bytes | str) -> Path:
     return path
 
 
+def _png(tmp: Path, rgb: np.ndarray) -> Path:
+    from fsi2p.data.io import write_image
+
+    write_image(tmp / "small.png", rgb)
+    return tmp / "small.png"
+
+
 def _cloud_npy(tmp: Path, cloud: np.ndarray) -> Path:
     np.save(tmp / "c.npy", cloud)
     return tmp / "c.npy"
@@ -176,6 +183,10 @@ CASES: list[tuple[str, Callable[[Path, dict], dict], str]] = [
     ("missing image", lambda t, b: {"--image": t / "nope.png"}, r"nope\.png: file not found"),
     ("garbage image", lambda t, b: {"--image": _write(t / "g.png", os.urandom(500))}, r"g\.png: not a readable image"),
     ("zero-byte image", lambda t, b: {"--image": _write(t / "z.png", b"")}, r"z\.png: not a readable image"),
+    ("image smaller than the patch grid", lambda t, b: {"--image": _png(t, np.zeros((3, 4, 3), np.uint8))},
+     r"image is 4x3 px, smaller than the model's 16x12 patch grid"),
+    ("one-pixel-high image", lambda t, b: {"--image": _png(t, np.zeros((1, 128, 3), np.uint8))},
+     r"image is 128x1 px, smaller than the model's 16x12 patch grid"),
     ("missing cloud", lambda t, b: {"--cloud": t / "nope.ply"}, r"nope\.ply: file not found"),
     ("empty cloud", lambda t, b: {"--cloud": _cloud_npy(t, np.zeros((0, 3), np.float32))}, r"c\.npy: the cloud has no"),
     ("cloud with NaN", _with_rows(np.nan, 5), r"c\.npy: 5 of 2944 points have NaN or inf"),

@@ -112,7 +112,8 @@ def toy(tmp_path_factory) -> dict[str, Path]:
                    splits={"train": [0], "test": [1, 2]})
     prepare("7scenes", root / "raw", root / "data", frames_per_fragment=4, verbose=False)
     cfg = apply_overrides(load_config("base"), [f"data.neighbor_limits={LIMITS}", "data.num_workers=0",
-                                                f"data.test_max_points={MAX_POINTS}", "name=toy"])
+                                                f"data.test_max_points={MAX_POINTS}", "name=toy",
+                                                "data.pixel_reference_width=null"])  # 64-px toys: radii as given
     ck = root / "run" / "checkpoints" / "last"
     ckpt.save_weights(ck / ckpt.MODEL_FILE, StandIn(), cfg, extra={"fsi2p.step": "7"})
     no_limits = apply_overrides(cfg, ["data.neighbor_limits=null"])
@@ -383,3 +384,23 @@ def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, m
     monkeypatch.setattr(ev, "solve_correspondences", failed)
     s = run_eval(toy, tmp_path / "out", "gt", "--max-pairs", "8")["summary"]
     assert s["mean"]["rr"] == 0.0
+
+
+def test_ransac_threshold_is_scaled_to_the_image_width(toy, tmp_path, monkeypatch) -> None:
+    """eval.reprojection_error (8 px) is given at data.pixel_reference_width: at 640 px the 64-px toy images get
+    0.8 px, floored at 1.5 px; without a reference width (the toy checkpoint) it is used as given."""
+    from fsi2p.engine import evaluate as ev
+    from fsi2p.geometry.camera import MIN_RADIUS_PX
+
+    seen = []
+    original = ev.solve_correspondences
+
+    def spy(corr, K, **kwargs):
+        seen.append(kwargs["reprojection_error"])
+        return original(corr, K, **kwargs)
+
+    monkeypatch.setattr(ev, "solve_correspondences", spy)
+    run_eval(toy, tmp_path / "out", "gt", "--max-pairs", "2")
+    assert len(seen) == 2 and all(r == 8.0 for r in seen)
+    run_eval(toy, tmp_path / "scaled", "gt", "--max-pairs", "2", "data.pixel_reference_width=640")
+    assert len(seen) == 4 and all(r == MIN_RADIUS_PX for r in seen[2:])

@@ -164,7 +164,7 @@ def test_collate_batch_is_the_same_with_both_backends() -> None:
     assert cfg.neighbor_backend == "auto" and resolve_backend("auto") == "numba"
     for f in dataclasses.fields(a):
         x, y, z = getattr(a, f.name), getattr(b, f.name), getattr(c, f.name)
-        if f.name == "meta":
+        if f.name in ("meta", "pixel_scale"):
             assert x == y == z
         elif isinstance(x, torch.Tensor):
             assert torch.equal(x, y) and torch.equal(y, z), f.name

@@ -334,6 +334,47 @@ def test_benchmark_preset_splits(tmp_path, monkeypatch, capsys):
     assert "wrote 4 scenes" in capsys.readouterr().out
 
 
+def test_seen_rooms_preset_holds_out_sequences_of_shared_rooms(tmp_path, monkeypatch):
+    # toy size of the real preset: every room has train, val and test sequences; prepare keeps them apart
+    from fsi2p.data.io import load_metadata
+    from fsi2p.data.prepare import prepare
+
+    small = dict(S.SEEN_ROOMS, scenes=2, frames_per_sequence=8, height=48, width=64)
+    monkeypatch.setattr(S, "SEEN_ROOMS", small)
+    assert main(["synth", "--out", str(tmp_path / "seen"), "--preset", "seen-rooms"]) == 0
+    out = tmp_path / "seen"
+    desc = json.loads((out / "seen-rooms.json").read_text())
+    assert desc["preset"] == "seen-rooms" and "splits" not in desc
+    for name in ("synth_00", "synth_01"):
+        assert (out / name / "TrainSplit.txt").read_text() == "sequence1\nsequence2\nsequence3\n"
+        assert (out / name / "ValSplit.txt").read_text() == "sequence4\n"
+        assert (out / name / "TestSplit.txt").read_text() == "sequence5\n"
+    summary = prepare("7scenes", out, tmp_path / "prep", frames_per_fragment=4, min_overlap=0.1, verbose=False)
+    assert summary["sequence_splits"]["synth_01/seq-05"] == "test"
+    rooms, sequences = {}, {}
+    for split in ("train", "val", "test"):
+        entries = load_metadata(tmp_path / "prep" / "metadata" / f"{split}.pkl")
+        assert entries, split
+        rooms[split] = {e["scene_name"] for e in entries}
+        sequences[split] = {(e["scene_name"], e[k].split("/")[1]) for e in entries for k in ("image_file", "cloud_file")}
+    assert rooms["train"] == rooms["val"] == rooms["test"] == {"synth_00", "synth_01"}  # rooms are shared
+    assert not sequences["train"] & sequences["test"] and not sequences["train"] & sequences["val"]
+    assert not sequences["val"] & sequences["test"]  # whole sequences are held out
+    # the demo renders just a test sequence: byte-identical to the preset's own
+    S.generate(tmp_path / "one", scenes=1, frames=small["frames_per_sequence"], seed=small["seed"], height=48,
+               width=64, sequences=1, first_sequence=5, progress=False)
+    for f in sorted((out / "synth_00" / "seq-05").iterdir()):
+        assert (tmp_path / "one" / "synth_00" / "seq-05" / f.name).read_bytes() == f.read_bytes(), f.name
+
+
+def test_real_seen_rooms_preset_is_fixed():
+    p = S.SEEN_ROOMS
+    assert p["seed"] == S.BENCHMARK["seed"] and p["scenes"] == 4 and p["sequences"] == 5
+    held = p["train_sequences"] + p["val_sequences"] + p["test_sequences"]
+    assert sorted(held) == list(range(1, p["sequences"] + 1))
+    assert set(range(p["scenes"])) <= set(S.BENCHMARK["train_scenes"])  # never the unseen benchmark's test rooms
+
+
 def test_real_benchmark_preset_is_fixed():
     b = S.BENCHMARK
     assert b["synth_version"] == S.SYNTH_VERSION == 3

@@ -20,7 +20,8 @@ data:
   num_stages: 4
   radius_factor: 2.5        # stage-0 radius 0.0625 m, doubled per stage
   neighbor_limits: null     # null = calibrated on the train set at the start of training, then stored
-  gt_radius_2d: 8.0         # pixels
+  gt_radius_2d: 8.0         # pixels at pixel_reference_width
+  pixel_reference_width: 640  # every pixel radius (GT, losses, RANSAC) is given at this width, scaled by W / 640
   gt_radius_3d: 0.0375      # metres
   num_workers: 8
 model:
@@ -60,6 +61,8 @@ model:
     coarse_negative_optimal: 1.4
     coarse_scale: 40.0
     coarse_positive_overlap: 0.3
+    coarse_radius_3d: 0.0375  # coarse GT bilateral overlap (sec. 3.6)
+    coarse_radius_2d: 8.0     # pixels at data.pixel_reference_width
     coarse_negative_overlap: 0.2
     fine_positive_margin: 0.1
     fine_negative_margin: 1.4
@@ -105,6 +108,8 @@ train:                      # sec. 6
   weight_decay: 1.0e-6
   lr_step: 1                # StepLR, epochs
   lr_gamma: 0.95
+  lr_schedule: epoch        # epoch = StepLR per epoch (reference) | iteration = lr_step counts optimizer steps
+  warmup_iterations: 0
   grad_accumulation: 1
   grad_clip_norm: null
   seed: 7351

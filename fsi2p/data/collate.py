@@ -17,6 +17,7 @@ import torch
 from fsi2p.data.neighbors import (build_grid, build_tree, grid_subsample, radius_count, radius_search,
                                   resolve_backend)
 from fsi2p.errors import FsI2PError
+from fsi2p.geometry.camera import REFERENCE_WIDTH, pixel_scale
 from fsi2p.records import Batch, Pair
 
 # skimage.color.rgb2gray weights (what the baseline's ``imread(as_gray=True)`` uses).
@@ -128,6 +129,7 @@ class CollateConfig:
     neighbor_limits: list[int] | None = field(default=None)
     workers: int = -1  # threads per neighbour search; set 1 when many DataLoader workers collate at once
     neighbor_backend: str = "auto"  # "auto" (numba if it imports) | "scipy" | "numba" (~3x less CPU, same arrays)
+    pixel_reference_width: float | None = REFERENCE_WIDTH  # pixel radii are given at this width (Batch.pixel_scale)
 
 
 def image_tensor(image: np.ndarray, grayscale: bool = True) -> tuple[torch.Tensor, float]:
@@ -189,6 +191,7 @@ def collate(pairs: list[Pair], cfg: CollateConfig) -> Batch:
         transform=transform,
         corr_pixels=corr_pixels,
         corr_indices=corr_indices,
+        pixel_scale=pixel_scale(image.shape[-1], cfg.pixel_reference_width),
         meta=meta,
     )
 

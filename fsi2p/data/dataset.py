@@ -25,7 +25,7 @@ import numpy as np
 from fsi2p.data.correspondences import gt_correspondences
 from fsi2p.data.io import load_cloud_npy, load_metadata, read_depth, read_image, read_intrinsics
 from fsi2p.errors import FsI2PError
-from fsi2p.geometry.camera import scale_intrinsics
+from fsi2p.geometry.camera import REFERENCE_WIDTH, pixel_scale, scale_intrinsics, scaled_radius
 from fsi2p.geometry.se3 import apply, inverse, is_rigid, make_transform, random_small_transform
 from fsi2p.records import Pair
 
@@ -80,13 +80,14 @@ class PairDataset:
     image_size: (H, W) to resize to (K scaled pixel-centre exactly, depth resized nearest), or None (native).
     max_points: random subset size (None = all points). augment: the baseline's training augmentation.
     overlap_threshold: keep pairs with ``overlap >= threshold`` (None = all). depth_scale: depth PNG units per metre.
+    r2d: ground-truth pixel radius given at ``pixel_reference_width`` (scaled to the image's width; None: as is).
     seed: base of the per-item random stream (seed, epoch, index); :meth:`set_epoch` changes the epoch.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, image_size: tuple[int, int] | None = None,
                  max_points: int | None = None, augment: bool = False, overlap_threshold: float | None = None,
                  depth_scale: float = 1000.0, seed: int = DEFAULT_SEED, r2d: float = 8.0, r3d: float = 0.0375,
-                 depth_limit: float = 6.0) -> None:
+                 depth_limit: float = 6.0, pixel_reference_width: float | None = REFERENCE_WIDTH) -> None:
         self.root = Path(root)
         self.data_dir = self.root / "data"
         self.split = split
@@ -104,6 +105,7 @@ class PairDataset:
         self.seed = int(seed)
         self.epoch = 0
         self.r2d, self.r3d, self.depth_limit = r2d, r3d, depth_limit
+        self.pixel_reference_width = pixel_reference_width  # r2d is given at this width (None: as is)
         self.metadata_file = find_metadata(self.root, split)
         if not self.data_dir.is_dir():
             raise FsI2PError(f"{self.root}: no data/ folder (found: {_listing(self.root)})")
@@ -162,7 +164,8 @@ class PairDataset:
         if self.augment:
             cloud, T = augment_pair(cloud, T, rng)
 
-        pixels, indices = gt_correspondences(depth, cloud, K, T, r2d=self.r2d, r3d=self.r3d,
+        r2d = scaled_radius(self.r2d, pixel_scale(image.shape[1], self.pixel_reference_width))
+        pixels, indices = gt_correspondences(depth, cloud, K, T, r2d=r2d, r3d=self.r3d,
                                              depth_limit=self.depth_limit)
         files = {k: str(e[k]) for k in ("image_file", "depth_file", "cloud_file")}
         return Pair(image=image, K=K, cloud=np.ascontiguousarray(cloud, dtype=np.float32), depth=depth, transform=T,

@@ -91,6 +91,34 @@ BENCHMARK = {
     "test_scenes": [6, 7],
 }
 
+# The seen-rooms benchmark (the 7-Scenes protocol, as the paper evaluates on 7-Scenes): every room has training,
+# validation and test sequences, so test views are new views of rooms seen in training. Rooms 0-3 are the unseen-rooms
+# benchmark's training rooms synth_00-03 (same seed); their sequences 1-2 are that benchmark's, 3-5 are new.
+SEEN_ROOMS = {
+    "name": "seen-rooms",
+    "synth_version": SYNTH_VERSION,
+    "format": "7scenes",
+    "seed": 20250101,
+    "scenes": 4,
+    "sequences": 5,
+    "frames_per_sequence": 150,
+    "height": 240,
+    "width": 320,
+    "noise": True,
+    # sequence numbers (1-based), the same in every room
+    "train_sequences": [1, 2, 3],
+    "val_sequences": [4],
+    "test_sequences": [5],
+}
+PRESETS = ("benchmark", "seen-rooms")
+
+
+def preset_spec(name: str) -> dict[str, Any]:
+    """The fixed description of preset ``name`` (looked up at call time)."""
+    if name not in PRESETS:
+        raise FsI2PError(f"unknown --preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return BENCHMARK if name == "benchmark" else SEEN_ROOMS
+
 # trajectory constants: per waypoint (every 20 frames) a step of STEP_M metres and a turn of the view direction
 STEP_M = (0.2, 0.5)
 TURN_SD, MAX_TURN = 0.25, 0.45  # yaw change, radians
@@ -1067,23 +1095,30 @@ def _split_frames(frames: int, sequences: int) -> list[int]:
 
 def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, frames: int = 100, seed: int = 0,
              height: int = 480, width: int = 640, sequences: int = 2, noise: bool = True, progress: bool = True,
-             workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None) -> dict:
+             workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None,
+             sequence_splits: dict[str, list[int]] | None = None, first_sequence: int = 1) -> dict:
     """Render ``scenes`` rooms into ``out`` in the ``fmt`` layout; returns the description written to synth.json.
 
     ``frames`` is per scene: in 7scenes it is split over ``sequences`` sequences (seq-01 …); in rgbdv2 each scene is
     one sequence. Without ``splits``, a 7scenes scene lists its last sequence in TestSplit.txt and the others in
     TrainSplit.txt (one sequence: train only). With ``splits`` = {"train": [...], "val": [...], "test": [...]}
-    (scene indices), every sequence of a scene goes to that scene's split (val ones in ValSplit.txt).
+    (scene indices), every sequence of a scene goes to that scene's split (val ones in ValSplit.txt). With
+    ``sequence_splits`` = {"train": [1, 2], "val": [3], "test": [4]} (1-based sequence numbers, 7scenes only), every
+    scene lists those sequences in its split files: held-out sequences of seen rooms (the 7-Scenes protocol).
+    ``first_sequence`` numbers (and seeds) the rendered sequences from there on: ``sequences=1, first_sequence=5``
+    renders just sequence 5 of each room, exactly as a 5-sequence run of the same seed and frame count does.
     Output appears atomically: everything is written to a hidden folder beside ``out`` and renamed at the end.
     """
     if fmt not in FORMATS:
         raise FsI2PError(f"unknown synth format {fmt!r}; choose one of {', '.join(FORMATS)}")
     for label, v in (("--scenes", scenes), ("--frames", frames), ("--height", height), ("--width", width),
-                     ("--sequences", sequences), ("--workers", workers)):
+                     ("--sequences", sequences), ("--workers", workers), ("first_sequence", first_sequence)):
         if not isinstance(v, (int, np.integer)) or v < 1:
             raise FsI2PError(f"{label} must be a positive integer, got {v!r}")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise FsI2PError(f"--seed must be a non-negative integer, got {seed!r}")
+    if sequence_splits is not None and (splits is not None or fmt != "7scenes"):
+        raise FsI2PError("sequence_splits needs the 7scenes layout and no scene splits")
     if fmt == "rgbdv2" and scenes > 99:
         raise FsI2PError("--scenes must be at most 99 for the rgbdv2 layout")
     out = Path(out)
@@ -1107,7 +1142,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
             scene = make_scene([seed, 1, si], name)
             scene_objs.append(scene)
             seq_desc = []
-            for qi, nf in enumerate(seq_frames):
+            for qi, nf in enumerate(seq_frames, start=first_sequence - 1):
                 poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi])
                 if fmt == "7scenes":
                     d = tmp / name / f"seq-{qi + 1:02d}"
@@ -1130,8 +1165,12 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
                     (tmp / "pc" / f"{si + 1:02d}.pose").write_text("".join(lines))
                 seq_desc.append({"sequence": f"seq-{qi + 1:02d}" if fmt == "7scenes" else name, "frames": nf})
             if fmt == "7scenes":
-                names = [f"sequence{qi + 1}" for qi in range(len(seq_frames))]
-                if splits is not None:
+                names = [f"sequence{qi + first_sequence}" for qi in range(len(seq_frames))]
+                if sequence_splits is not None:
+                    which = "seen"
+                    lists = {k: [f"sequence{i}" for i in sequence_splits.get(k, []) if f"sequence{i}" in names]
+                             for k in ("train", "val", "test")}
+                elif splits is not None:
                     which = split_of.get(si, "train")
                     lists = {k: (names if k == which else []) for k in ("train", "val", "test")}
                 else:
@@ -1207,13 +1246,20 @@ def _render_all(jobs: list[_Job], state: dict[str, Any], workers: int, progress:
         bar.close()
 
 
-def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: int = 1) -> dict:
-    """The fixed, versioned benchmark (:data:`BENCHMARK`): 7scenes layout, disjoint train/val/test rooms."""
-    p = BENCHMARK
+def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: int = 1,
+                       preset: str = "benchmark") -> dict:
+    """A fixed, versioned benchmark of :data:`PRESETS`: ``benchmark`` (:data:`BENCHMARK`, disjoint train/val/test
+    rooms, RGB-D V2-like) or ``seen-rooms`` (:data:`SEEN_ROOMS`, held-out sequences of the training rooms)."""
+    p = preset_spec(preset)
+    if "train_scenes" in p:
+        split_args: dict[str, Any] = {"splits": {"train": p["train_scenes"], "val": p["val_scenes"],
+                                                 "test": p["test_scenes"]}}
+    else:
+        split_args = {"sequence_splits": {"train": p["train_sequences"], "val": p["val_sequences"],
+                                          "test": p["test_sequences"]}}
     return generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * p["sequences"],
                     seed=p["seed"], height=p["height"], width=p["width"], sequences=p["sequences"],
-                    noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
-                    splits={"train": p["train_scenes"], "val": p["val_scenes"], "test": p["test_scenes"]})
+                    noise=p["noise"], progress=progress, workers=workers, preset=p["name"], **split_args)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -1232,18 +1278,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=None, help="image width (default 640)")
     parser.add_argument("--no-noise", action="store_true", help="ideal sensor: exact depth, no colour noise")
     parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
-    parser.add_argument("--preset", default=None, help="'benchmark': the fixed synthetic benchmark (fixes all else)")
+    parser.add_argument("--preset", default=None,
+                        help="a fixed synthetic benchmark (fixes all else): 'benchmark' (unseen test rooms) or "
+                             "'seen-rooms' (held-out sequences of the training rooms, the 7-Scenes protocol)")
 
 
 def run(args: argparse.Namespace) -> int:
     fixed = ("format", "scenes", "frames", "sequences", "seed", "height", "width")
     if args.preset is not None:
-        if args.preset != "benchmark":
-            raise FsI2PError(f"unknown --preset {args.preset!r}; the only preset is 'benchmark'")
+        preset_spec(args.preset)
         given = [f"--{k}" for k in fixed if getattr(args, k) is not None] + (["--no-noise"] if args.no_noise else [])
         if given:
-            raise FsI2PError(f"--preset benchmark fixes {', '.join(given)}; leave them out")
-        desc = generate_benchmark(args.out, workers=args.workers)
+            raise FsI2PError(f"--preset {args.preset} fixes {', '.join(given)}; leave them out")
+        desc = generate_benchmark(args.out, workers=args.workers, preset=args.preset)
     else:
         def val(name: str, default: Any) -> Any:
             v = getattr(args, name)

@@ -36,7 +36,6 @@ Same inputs and seed give the same metrics.json apart from ``summary.timings``.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import functools
 import json
@@ -48,7 +47,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -59,9 +58,10 @@ from fsi2p.config import Config, apply_overrides
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, solve_correspondences
 from fsi2p.engine.train import (DataSource, SeededDataset, _accept_overrides_anywhere, default_data_source,
-                                default_model_builder, derive_seed, isolated_rng, worker_init_fn)
+                                default_model_builder, derive_seed, seeded, worker_init_fn)
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry import metrics as M
+from fsi2p.geometry.camera import scaled_radius
 from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.geometry.report import default_settings, write_report
 from fsi2p.models.analysis import DepthDistribution, depth_distribution, mmd
@@ -377,7 +377,8 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
     results, regs = [], []
     for r in range(e.repeats):
         reg = solve_correspondences(corr, K, pnp_backend=e.pnp_backend, iterations=e.pnp_iterations,
-                                    reprojection_error=e.reprojection_error, confidence=e.confidence,
+                                    reprojection_error=scaled_radius(e.reprojection_error, batch.pixel_scale),
+                                    confidence=e.confidence,
                                     seed=e.seed + r)
         regs.append(reg)
         # A failed RANSAC returns no pose (the reference would score OpenCV's zero rvec/tvec, i.e. the identity,
@@ -636,17 +637,6 @@ def _commit(staging: Path, out: Path) -> None:
 # The loop
 
 
-@contextlib.contextmanager
-def _seeded(seed: int, device: torch.device) -> Iterator[None]:
-    """Global python/numpy/torch (and CUDA) RNGs seeded for one pair, restored after (a sampling model stays
-    deterministic per pair, whatever ran before)."""
-    cuda = [device.index or 0] if device.type == "cuda" else []
-    with torch.random.fork_rng(devices=cuda), isolated_rng(seed):
-        if cuda:
-            torch.cuda.manual_seed(seed)
-        yield
-
-
 def _progress(total: int):
     from tqdm import tqdm
 
@@ -727,7 +717,7 @@ def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: s
         bar = _progress(n)
         try:
             for i, (batch, extras) in enumerate(loader):
-                with _seeded(derive_seed(cfg.train.seed, 7, i), dev):
+                with seeded(derive_seed(cfg.train.seed, 7, i), dev):
                     o = evaluate_batch(model, batch, extras, cfg, index=i)
                 rel = pair_file(o, taken)
                 rec = pair_record(o, rel)
@@ -759,7 +749,9 @@ def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: s
             data={"root": str(data_root), "format": d.format, "image_size": d.image_size,
                   "test_max_points": d.test_max_points, "overlap_threshold": d.overlap_threshold,
                   "neighbor_limits": d.neighbor_limits, "grayscale": d.grayscale, "depth_limit": d.depth_limit,
-                  "dataset_seed": cfg.train.seed})
+                  "dataset_seed": cfg.train.seed,
+                  # pixel radii (the RANSAC threshold too) are given at this width, scaled to the image's
+                  "pixel_reference_width": d.pixel_reference_width})
         title = f"fsi2p eval: {cfg.name} on {split} ({Path(data_root).name})"
         json_path, md_path = write_report(summary, staging, title=title, settings=settings)
         md_path.write_text(md_path.read_text() + extra_markdown(summary))

@@ -89,6 +89,17 @@ def isolated_rng(seed: int) -> Iterator[None]:
         torch.set_rng_state(th)
 
 
+@contextlib.contextmanager
+def seeded(seed: int, device: torch.device) -> Iterator[None]:
+    """:func:`isolated_rng` plus the CUDA RNG of ``device``: one pair's evaluation or registration is a function of
+    its seed (a sampling model such as DLAS stays deterministic per pair, whatever ran before)."""
+    cuda = [device.index or 0] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda), isolated_rng(seed):
+        if cuda:
+            torch.cuda.manual_seed(seed)
+        yield
+
+
 def worker_init_fn(worker_id: int) -> None:
     """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does)."""
     seed = torch.initial_seed() % 2**32
@@ -178,7 +189,7 @@ def _default_dataset(cfg: Config, split: str) -> Dataset | None:
                        max_points=d.train_max_points if is_train else d.test_max_points,
                        augment=d.augment and is_train, overlap_threshold=d.overlap_threshold,
                        depth_scale=d.depth_scale, seed=cfg.train.seed, r2d=d.gt_radius_2d, r3d=d.gt_radius_3d,
-                       depth_limit=d.depth_limit)
+                       depth_limit=d.depth_limit, pixel_reference_width=d.pixel_reference_width)
 
 
 def _default_collate(cfg: Config, split: str) -> Callable[[list], Any]:
@@ -186,7 +197,7 @@ def _default_collate(cfg: Config, split: str) -> Callable[[list], Any]:
 
     d = cfg.data
     return Collator(CollateConfig(grayscale=d.grayscale, num_stages=d.num_stages, voxel_size=d.voxel_size,
-                                  radius_factor=d.radius_factor,
+                                  radius_factor=d.radius_factor, pixel_reference_width=d.pixel_reference_width,
                                   neighbor_limits=None if d.neighbor_limits is None else list(d.neighbor_limits)))
 
 
@@ -425,7 +436,7 @@ class Trainer:
             raise FsI2PError(f"{type(model).__name__} has no compute_loss(batch, outputs)")
         self.core = model
         self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=tc.lr_step, gamma=tc.lr_gamma)
+        self.scheduler = None  # the learning rate is a function of (step, epoch): learning_rate()
         self.last_val: dict[str, float] = {}
         step, epoch, start_batch = 0, 0, 0
         if last is not None:
@@ -505,6 +516,8 @@ class Trainer:
                     continue
                 if tc.grad_clip_norm is not None:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = learning_rate(tc, step, epoch)
                 self.optimizer.step()
                 self.optimizer.zero_grad(set_to_none=True)
                 step += 1
@@ -538,7 +551,6 @@ class Trainer:
             epoch += 1
             if epoch % tc.val_every == 0 or done or (num_epochs is not None and epoch >= num_epochs):
                 self.last_val = self._validate_and_log(val_loader, logger, step, epoch - 1)
-            self.scheduler.step()  # StepLR counts epochs
             names = ["last"] + ([f"epoch-{epoch}"] if tc.keep_epoch_checkpoints else [])
             self._save(names, self._progress(step, epoch, 0))
             logger.plot()
@@ -570,6 +582,20 @@ class Trainer:
         shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
         self.info(f"validation after epoch {epoch + 1} / step {step}: {shown} ({time.perf_counter() - t0:.1f} s)")
         return values
+
+
+def learning_rate(tc: Any, step: int, epoch: int) -> float:
+    """The lr of optimizer step ``step`` (0-based) in epoch ``epoch`` (0-based), for ``train.*`` config ``tc``.
+
+    ``lr_schedule=epoch``: lr * gamma^(epoch // lr_step), the reference's StepLR stepped once per epoch (a small
+    training set decays it fast: 0.95^epochs). ``iteration``: lr * gamma^(step // lr_step), independent of the
+    dataset size. Both with a linear warm-up over the first ``warmup_iterations`` steps.
+    """
+    count = epoch if tc.lr_schedule == "epoch" else step
+    lr = tc.lr * tc.lr_gamma ** (count // tc.lr_step)
+    if tc.warmup_iterations and step < tc.warmup_iterations:
+        lr *= (step + 1) / tc.warmup_iterations
+    return float(lr)
 
 
 RESUME_MAY_CHANGE = ("train.epochs", "train.max_iterations", "train.log_every", "train.val_every",

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import torch
 
 from fsi2p.errors import FsI2PError
 
@@ -36,6 +39,31 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return K2
 
 
+REFERENCE_WIDTH = 640  # px: the reference defines every pixel radius at 640x480
+
+
+def pixel_scale(width: int, reference_width: float | None = REFERENCE_WIDTH) -> float:
+    """Factor that turns a pixel radius given at ``reference_width`` into one at ``width`` (1.0 when None).
+
+    A radius of r px at 640 px covers the same view angle as r * width / 640 px at ``width`` (same field of view),
+    so ground-truth, loss and RANSAC radii keep their meaning in metres when a model runs on smaller images.
+    """
+    if reference_width is None:
+        return 1.0
+    if reference_width <= 0 or width <= 0:
+        raise FsI2PError(f"pixel radii need positive widths, got image width {width}, reference {reference_width}")
+    return float(width) / float(reference_width)
+
+
+MIN_RADIUS_PX = 1.5  # a pixel test is quantised to whole pixels: below ~sqrt(2) px exact matches start to fail
+
+
+def scaled_radius(radius_px: float, scale: float) -> float:
+    """``radius_px`` (given at the reference width) at an image ``scale`` x as wide, never below 1.5 px (or below
+    the radius itself, when that is smaller): tiny images keep the exact pixel-centre matches."""
+    return max(float(radius_px) * float(scale), min(float(radius_px), MIN_RADIUS_PX))
+
+
 def project(points_cam: np.ndarray, K: np.ndarray, eps: float = 1e-8) -> np.ndarray:
     """(N, 3) camera-frame points -> (N, 2) float (u, v). z is clamped to eps (points behind give garbage)."""
     z = np.maximum(points_cam[:, 2:3], eps)
@@ -43,11 +71,15 @@ def project(points_cam: np.ndarray, K: np.ndarray, eps: float = 1e-8) -> np.ndar
     return uv1[:, :2]
 
 
-def back_project(depth: np.ndarray, K: np.ndarray, depth_limit: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) depth in metres -> camera points (H, W, 3) and validity mask (H, W).
+def back_project(depth: Any, K: Any, depth_limit: float | None = None) -> tuple[Any, Any]:
+    """(H, W) depth in metres -> camera points (H, W, 3) and validity mask (H, W), numpy or torch (as ``depth``).
 
-    Invalid pixels (depth <= 0, non-finite, or > depth_limit) get (0, 0, 0) and mask False.
+    Invalid pixels (depth <= 0, non-finite, or > depth_limit) get (0, 0, 0) and mask False. Pixel (u, v) is the
+    integer column/row (the reference's numpy version divides by the width with true division, off by < 1 px in v;
+    we use exact rows in both).
     """
+    if isinstance(depth, torch.Tensor):
+        return _back_project_torch(depth, K, depth_limit)
     depth = np.asarray(depth, dtype=np.float32)
     h, w = depth.shape
     valid = np.isfinite(depth) & (depth > 0)
@@ -58,6 +90,22 @@ def back_project(depth: np.ndarray, K: np.ndarray, depth_limit: float | None = N
     x = (u - K[0, 2]) * z / K[0, 0]
     y = (v - K[1, 2]) * z / K[1, 1]
     return np.stack([x, y, z], axis=-1).astype(np.float32), valid
+
+
+def _back_project_torch(depth: torch.Tensor, K: Any, depth_limit: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+    if depth.dim() != 2:
+        raise FsI2PError(f"depth must be (H, W), got shape {tuple(depth.shape)}")
+    depth = depth if depth.is_floating_point() else depth.float()
+    K = torch.as_tensor(K, dtype=depth.dtype, device=depth.device)
+    valid = torch.isfinite(depth) & (depth > 0)
+    if depth_limit is not None:
+        valid &= depth <= depth_limit
+    z = torch.where(valid, depth, torch.zeros_like(depth))
+    v, u = torch.meshgrid(torch.arange(depth.shape[0], device=depth.device, dtype=depth.dtype),
+                          torch.arange(depth.shape[1], device=depth.device, dtype=depth.dtype), indexing="ij")
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return torch.stack([x, y, z], dim=-1), valid
 
 
 def points_in_image(uv: np.ndarray, height: int, width: int) -> np.ndarray:

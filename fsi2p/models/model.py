@@ -24,10 +24,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsi2p.config import ModelConfig
+from fsi2p.geometry.camera import back_project, scaled_radius
 from fsi2p.models.image_backbone import ImageBackbone
+from fsi2p.models.layers import gather_padded
 from fsi2p.models.losses import coarse_loss_from_similarity, fine_loss
 from fsi2p.models.matching import coarse_matching_scores, fine_matching, unique_pairs
-from fsi2p.models.patches import (apply_transform, back_project, gather_image_patches, node_correspondences,
+from fsi2p.models.patches import (apply_transform, gather_image_patches, node_correspondences,
                                   patchify, pixel_grid, point_to_node_partition, render)
 from fsi2p.models.point_backbone import PointBackbone
 from fsi2p.models.transformer import FeaturePyramid, FusionModule, tokens_to_map
@@ -184,8 +186,11 @@ class I2PModel(nn.Module):
 
     # ------------------------------------------------------------------------------------------------ losses
     def ground_truth_patches(self, batch: Any, out: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Bilateral-overlap patch correspondences of all levels (image indices with level offsets)."""
-        p = self.cfg.patches
+        """Bilateral-overlap patch correspondences of all levels (image indices with level offsets).
+
+        Radii: ``loss.coarse_radius_3d`` metres and ``loss.coarse_radius_2d`` px at the reference width, scaled by
+        ``batch.pixel_scale``.
+        """
         T = batch.transform
         height, width = batch.image.shape[-2:]
         img_pixels = pixel_grid(height, width, device=T.device).reshape(-1, 2)
@@ -193,16 +198,16 @@ class I2PModel(nn.Module):
         pcd_cam = apply_transform(batch.points[0], T)
         pcd_pix = render(pcd_cam, batch.K)
         knn_idx, knn_masks = out["pcd_node_knn_indices"], out["pcd_node_knn_masks"]
-        pad = lambda x, v: torch.cat([x, torch.full_like(x[:1], v)], dim=0)  # noqa: E731 - index N = padding
-        pcd_points = pad(pcd_cam, 1e10)[knn_idx]
-        pcd_pixels = pad(pcd_pix, 1e10)[knn_idx]
+        pcd_points = gather_padded(pcd_cam, knn_idx, 1e10)  # index N = padding, far away in 3D and 2D
+        pcd_pixels = gather_padded(pcd_pix, knn_idx, 1e10)
         results = []
         for level, idx in enumerate(patches.pixel_indices):
             pts, pix, msk, node_msk = gather_image_patches(out["img_points"], img_pixels, out["img_masks"], idx)
             lo, hi = patches.offsets[level], patches.offsets[level + 1]
             node_msk = node_msk & patches.node_masks[lo:hi]
             i, j, ri, rp = node_correspondences(pts, pix, msk, pcd_points, pcd_pixels, knn_masks, node_msk,
-                                                out["pcd_node_masks"], r3d=0.0375, r2d=8.0)
+                                                out["pcd_node_masks"], r3d=self.cfg.loss.coarse_radius_3d,
+                                                r2d=scaled_radius(self.cfg.loss.coarse_radius_2d, batch.pixel_scale))
             results.append((i + lo, j, ri, rp))
         return tuple(torch.cat([r[k] for r in results]) for k in range(4))  # type: ignore[return-value]
 
@@ -226,7 +231,8 @@ class I2PModel(nn.Module):
             out["img_points"].reshape(height, width, 3), pcd_cam, render(pcd_cam, batch.K),
             max_samples=lc.fine_max_samples,
             pos_radius_3d=lc.fine_positive_radius_3d, neg_radius_3d=lc.fine_negative_radius_3d,
-            pos_radius_2d=lc.fine_positive_radius_2d, neg_radius_2d=lc.fine_negative_radius_2d,
+            pos_radius_2d=scaled_radius(lc.fine_positive_radius_2d, batch.pixel_scale),
+            neg_radius_2d=scaled_radius(lc.fine_negative_radius_2d, batch.pixel_scale),
             pos_margin=lc.fine_positive_margin, neg_margin=lc.fine_negative_margin,
             pos_optimal=lc.fine_positive_optimal, neg_optimal=lc.fine_negative_optimal, log_scale=lc.fine_scale)
         matching = lc.coarse_weight * coarse + lc.fine_weight * fine

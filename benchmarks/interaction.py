@@ -1,6 +1,6 @@
 """Seconds per training iteration (forward + loss + backward) of the FS-I2P interaction configs on real pairs.
 
-    OMP_NUM_THREADS=1 python benchmarks/interaction.py --data /work/data/bench --pairs 6 \
+    OMP_NUM_THREADS=1 python benchmarks/interaction.py --data data/bench --pairs 6 \
         --threads 1 --configs baseline-cpu-small fsi2p-cpu-small \
         "fsi2p-cpu-small:model.interaction.depth=2,model.policy.enabled=false"
 

@@ -292,7 +292,8 @@ class Registrator:
         checkpoint). Weights are safetensors and the config JSON in its metadata: nothing is unpickled.
         device: "auto" (CUDA when available) | "cpu" | "cuda" | "cuda:N". kwargs go to :class:`Registrator`."""
         from fsi2p.engine import checkpoint as ckpt
-        from fsi2p.engine.evaluate import find_weights, resolve_device
+        from fsi2p.engine.checkpoint import find_weights
+        from fsi2p.engine.evaluate import resolve_device
         from fsi2p.engine.train import default_model_builder
 
         weights = find_weights(default_checkpoint() if path is None else path)

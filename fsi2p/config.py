@@ -197,6 +197,7 @@ class TrainConfig:
     lr_gamma: float = 0.95
     lr_schedule: Literal["epoch", "iteration"] = "epoch"  # epoch = the reference's StepLR; iteration = per step
     warmup_iterations: int = 0  # linear warm-up from lr / warmup_iterations over the first optimizer steps
+    init_checkpoint: str | None = None  # fine-tuning: a fresh run starts from these weights (ignored on --resume)
     grad_accumulation: int = 1  # micro-batches per optimizer step (per process)
     grad_clip_norm: float | None = None
     seed: int = 7351

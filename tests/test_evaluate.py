@@ -20,7 +20,7 @@ from fsi2p.config import apply_overrides, load_config
 from fsi2p.data.collate import CollateConfig, Collator
 from fsi2p.data.dataset import PairDataset
 from fsi2p.engine import checkpoint as ckpt
-from fsi2p.engine.evaluate import (camera_points_at, camera_points_at_ref, coarse_precision, find_weights, main,
+from fsi2p.engine.evaluate import (camera_points_at, camera_points_at_ref, coarse_precision, main,
                                    median_valid_depth)
 from fsi2p.engine.inference import register_batch, select_correspondences, solve_correspondences
 from fsi2p.errors import FsI2PError
@@ -219,6 +219,8 @@ def test_solve_correspondences_seeds_and_inlier_order(backend) -> None:
 
 
 def test_find_weights_accepts_file_folder_and_run(toy) -> None:
+    from fsi2p.engine.checkpoint import find_weights
+
     target = toy["ckpt"] / ckpt.MODEL_FILE
     assert find_weights(target) == target
     assert find_weights(toy["ckpt"]) == target

@@ -429,3 +429,19 @@ if __name__ == "__main__":
     if mode == "ddp":
         raise SystemExit(_ddp_worker(rest[0]))
     raise SystemExit(f"unknown mode {mode}")
+
+
+def test_init_checkpoint_starts_a_fresh_run_from_given_weights(tmp_path):
+    src = train(toy_config(**{"train.max_iterations": 3}), tmp_path / "src", data=toy_source(),
+                model_builder=tiny_model).model.state_dict()
+    # a tiny lr: after one step the fine-tuned model still holds the source weights, a fresh one does not
+    cfg = toy_config(**{"train.max_iterations": 1, "train.lr": 1e-12, "train.seed": 999,
+                        "train.init_checkpoint": str(tmp_path / "src")})
+    tuned = train(cfg, tmp_path / "tuned", data=toy_source(), model_builder=tiny_model).model.state_dict()
+    fresh = train(apply_overrides(cfg, ["train.init_checkpoint=null"]), tmp_path / "fresh", data=toy_source(),
+                  model_builder=tiny_model).model.state_dict()
+    assert all(torch.allclose(tuned[k], v, atol=1e-9) for k, v in src.items())
+    assert not all(torch.allclose(fresh[k], v, atol=1e-6) for k, v in src.items())
+    with pytest.raises(FsI2PError, match="checkpoint not found"):
+        train(apply_overrides(cfg, [f"train.init_checkpoint={tmp_path / 'none'}"]), tmp_path / "bad",
+              data=toy_source(), model_builder=tiny_model)

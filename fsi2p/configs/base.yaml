@@ -110,6 +110,7 @@ train:                      # sec. 6
   lr_gamma: 0.95
   lr_schedule: epoch        # epoch = StepLR per epoch (reference) | iteration = lr_step counts optimizer steps
   warmup_iterations: 0
+  init_checkpoint: null     # fine-tuning: start a fresh run from these weights (a run, checkpoint or .safetensors)
   grad_accumulation: 1
   grad_clip_norm: null
   seed: 7351

@@ -305,6 +305,27 @@ def save_checkpoint(directory: str | os.PathLike, *, model: nn.Module, cfg: Conf
     return commit_directory(tmp, target)
 
 
+def find_weights(path: str | os.PathLike) -> Path:
+    """The ``model.safetensors`` of a weights file, a checkpoint folder or a run folder (its ``checkpoints/last``)."""
+    p = Path(path)
+    if not p.exists():
+        raise FsI2PError(f"{p}: checkpoint not found")
+    if p.is_file():
+        return p
+    if (p / MODEL_FILE).is_file() or (p / STATE_FILE).is_file():
+        d = resolve_checkpoint(p)
+    elif (p / "checkpoints").is_dir():
+        last = find_last_checkpoint(p)
+        if last is None:
+            raise FsI2PError(f"{p}: run folder without a complete checkpoints/last")
+        d = last
+    else:
+        raise FsI2PError(f"{p}: not a checkpoint (no {MODEL_FILE}) nor a run folder (no checkpoints/)")
+    if not (d / MODEL_FILE).is_file():
+        raise FsI2PError(f"{d}: checkpoint folder without {MODEL_FILE}")
+    return d / MODEL_FILE
+
+
 def resolve_checkpoint(directory: str | os.PathLike) -> Path:
     """The complete checkpoint folder at ``directory`` (or its ``.old-`` twin after a crash mid-replacement)."""
     d = Path(directory)

@@ -85,27 +85,6 @@ MMD_MAX_SAMPLES = 512  # per side and pair: 512 x 512 kernel matrices keep the M
 # Inputs
 
 
-def find_weights(path: str | os.PathLike) -> Path:
-    """The ``model.safetensors`` of a weights file, a checkpoint folder or a run folder (its ``checkpoints/last``)."""
-    p = Path(path)
-    if not p.exists():
-        raise FsI2PError(f"{p}: checkpoint not found")
-    if p.is_file():
-        return p
-    if (p / ckpt.MODEL_FILE).is_file() or (p / ckpt.STATE_FILE).is_file():
-        d = ckpt.resolve_checkpoint(p)
-    elif (p / "checkpoints").is_dir():
-        last = ckpt.find_last_checkpoint(p)
-        if last is None:
-            raise FsI2PError(f"{p}: run folder without a complete checkpoints/last")
-        d = last
-    else:
-        raise FsI2PError(f"{p}: not a checkpoint (no {ckpt.MODEL_FILE}) nor a run folder (no checkpoints/)")
-    if not (d / ckpt.MODEL_FILE).is_file():
-        raise FsI2PError(f"{d}: checkpoint folder without {ckpt.MODEL_FILE}")
-    return d / ckpt.MODEL_FILE
-
-
 def check_overrides(overrides: list[str] | tuple[str, ...]) -> None:
     """Only ``eval.*`` / ``data.*`` keys, and none of :data:`FROZEN_KEYS`."""
     for item in overrides:
@@ -669,7 +648,7 @@ def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: s
         raise FsI2PError(f"--max-pairs must be >= 1, got {max_pairs}")
     if not Path(data_root).is_dir():
         raise FsI2PError(f"--data {data_root}: dataset folder not found")
-    weights_file = find_weights(checkpoint)
+    weights_file = ckpt.find_weights(checkpoint)
     state, stored = ckpt.load_weights(weights_file, device="cpu")
     meta = ckpt.read_metadata(weights_file)
     cfg, split = eval_config(stored, data_root=data_root, split=split, pnp_backend=pnp_backend, repeats=repeats,

@@ -18,7 +18,7 @@ from fsi2p.errors import FsI2PError
 def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = False) -> Path:
     """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``); returns ``dst``."""
     from fsi2p.engine import checkpoint as ckpt
-    from fsi2p.engine.evaluate import find_weights
+    from fsi2p.engine.checkpoint import find_weights
 
     weights = find_weights(src)
     state, cfg = ckpt.load_weights(weights)

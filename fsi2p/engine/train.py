@@ -412,6 +412,13 @@ class Trainer:
         core.train(was_training)
         return reduce_sums(sums, counts, self.dist)
 
+    def _initialise(self, model: nn.Module, source: str) -> None:
+        """Fine-tuning: the model's weights from ``source`` (same architecture; the optimizer starts fresh)."""
+        weights = ckpt.find_weights(source)
+        state, _ = ckpt.load_weights(weights, device="cpu")
+        ckpt.load_model_state(model, state, str(weights))
+        self.info(f"initialised the model from {weights}")
+
     # ---- the loop
     def fit(self) -> TrainResult:
         cfg, tc = self.cfg, self.cfg.train
@@ -435,6 +442,8 @@ class Trainer:
         if not hasattr(model, "compute_loss"):
             raise FsI2PError(f"{type(model).__name__} has no compute_loss(batch, outputs)")
         self.core = model
+        if last is None and tc.init_checkpoint:
+            self._initialise(model, tc.init_checkpoint)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.scheduler = None  # the learning rate is a function of (step, epoch): learning_rate()
         self.last_val: dict[str, float] = {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -23,11 +24,12 @@ from torch import nn
 from fsi2p.config import Config, apply_overrides
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine.logging import read_metrics
-from fsi2p.engine.train import (KILL_ENV, DataSource, ResumableSampler, SeededDataset, main, seed_everything,
+from fsi2p.engine.train import (DataSource, ResumableSampler, SeededDataset, main, seed_everything,
                                 train)
 from fsi2p.errors import FsI2PError
 from fsi2p.records import Batch
 
+KILL_ENV = "FSI2P_TEST_KILL_AT_STEP"  # the subprocess test script kills itself after this step
 HERE = Path(__file__).resolve()
 
 
@@ -421,16 +423,6 @@ def _ddp_worker(out: str) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    torch.set_num_threads(1)
-    mode, rest = sys.argv[1], sys.argv[2:]
-    if mode == "train":
-        raise SystemExit(main(rest, data=toy_source(), model_builder=tiny_model))
-    if mode == "ddp":
-        raise SystemExit(_ddp_worker(rest[0]))
-    raise SystemExit(f"unknown mode {mode}")
-
-
 def test_init_checkpoint_starts_a_fresh_run_from_given_weights(tmp_path):
     src = train(toy_config(**{"train.max_iterations": 3}), tmp_path / "src", data=toy_source(),
                 model_builder=tiny_model).model.state_dict()
@@ -445,3 +437,25 @@ def test_init_checkpoint_starts_a_fresh_run_from_given_weights(tmp_path):
     with pytest.raises(FsI2PError, match="checkpoint not found"):
         train(apply_overrides(cfg, [f"train.init_checkpoint={tmp_path / 'none'}"]), tmp_path / "bad",
               data=toy_source(), model_builder=tiny_model)
+
+
+def kill_at(step: int):
+    """Step callback: SIGKILL this process right after step ``step``'s checkpoint point (the resume test)."""
+    def callback(now: int) -> None:
+        if now == step:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+    return callback
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    mode, rest = sys.argv[1], sys.argv[2:]
+    if mode == "train":
+        kill = [kill_at(int(os.environ[KILL_ENV]))] if KILL_ENV in os.environ else []
+        raise SystemExit(main(rest, data=toy_source(), model_builder=tiny_model, step_callbacks=kill))
+    if mode == "ddp":
+        raise SystemExit(_ddp_worker(rest[0]))
+    raise SystemExit(f"unknown mode {mode}")
+

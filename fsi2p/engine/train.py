@@ -36,7 +36,6 @@ import os
 import random
 import re
 import shutil
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -54,9 +53,6 @@ from fsi2p.engine.distributed import (DistInfo, barrier, broadcast_ints, cleanup
                                       reduce_sums, wrap_model)
 from fsi2p.engine.logging import MetricsLogger
 from fsi2p.errors import FsI2PError
-
-KILL_ENV = "FSI2P_TEST_KILL_AT_STEP"  # tests: SIGKILL this process right after step N's checkpoint point
-
 
 # --------------------------------------------------------------------------------------------------------------------
 # Seeding
@@ -261,14 +257,6 @@ def _scalar(value: Any, key: str) -> float:
     return float(value)
 
 
-def _kill_hook(step: int) -> None:
-    target = os.environ.get(KILL_ENV)
-    if target and int(target) == step:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
 class _Progress:
     """tqdm bar on rank 0 when stderr is a terminal; otherwise nothing."""
 
@@ -290,13 +278,40 @@ class _Progress:
             self.bar.close()
 
 
+@dataclass
+class _Position:
+    """Where training is: optimizer steps done, epoch (0-based), next batch of that epoch."""
+
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0
+
+
+@dataclass
+class _Window:
+    """Per-step logged values between two metrics.csv rows."""
+
+    values: dict[str, list[float]] = field(default_factory=dict)
+    start: float = field(default_factory=time.perf_counter)
+    steps: int = 0
+
+    def add(self, step_values: dict[str, float]) -> None:
+        for k, v in step_values.items():
+            self.values.setdefault(k, []).append(v)
+        self.steps += 1
+
+
 class Trainer:
-    """One training run in ``run_dir``. Use :func:`train` or ``fsi2p train``."""
+    """One training run in ``run_dir``. Use :func:`train` or ``fsi2p train``.
+
+    ``step_callbacks`` are called with the step number after every checkpoint point (tests kill the process there).
+    """
 
     def __init__(self, cfg: Config, run_dir: str | os.PathLike, *, resume: bool = False,
                  data: DataSource | None = None, model_builder: Callable[[Any], nn.Module] | None = None,
-                 dist_info: DistInfo | None = None) -> None:
+                 dist_info: DistInfo | None = None, step_callbacks: list[Callable[[int], None]] | None = None) -> None:
         self.cfg = cfg
+        self.step_callbacks = list(step_callbacks or [])
         self.run_dir = Path(run_dir)
         self.resume = resume
         self.data = data or default_data_source()
@@ -386,8 +401,8 @@ class Trainer:
             ckpt.commit_directory(tmp, root / names[0])
         barrier(self.dist)
 
-    def _progress(self, step: int, epoch: int, batch_in_epoch: int) -> dict[str, Any]:
-        return {"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+    def _progress(self, pos: _Position) -> dict[str, Any]:
+        return {"step": pos.step, "epoch": pos.epoch, "batch_in_epoch": pos.batch,
                 "world_size": self.dist.world_size, "last_val": self.last_val, "time": time.time()}
 
     # ---- validation
@@ -399,8 +414,7 @@ class Trainer:
         core.eval()
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
-        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
-        with torch.no_grad(), torch.random.fork_rng(devices=cuda), isolated_rng(derive_seed(self.cfg.train.seed, 2)):
+        with torch.no_grad(), seeded(derive_seed(self.cfg.train.seed, 2), self.device):
             for batch in loader:
                 batch = _to_device(batch, self.device)
                 losses = core.compute_loss(batch, core(batch))
@@ -419,17 +433,17 @@ class Trainer:
         ckpt.load_model_state(model, state, str(weights))
         self.info(f"initialised the model from {weights}")
 
-    # ---- the loop
-    def fit(self) -> TrainResult:
-        cfg, tc = self.cfg, self.cfg.train
+    # ---- set-up of the run
+    def _setup(self) -> tuple[nn.Module, SeededDataset, SeededDataset | None, _Position]:
+        """Config (the run's own on resume), seeds, datasets, neighbour limits, model, optimizer, restored state."""
         last = self._check_run_dir()
         if last is not None:
             # the run's own config (neighbour limits included) wins; the caller's cfg only changes train.* keys
-            self.cfg, ignored = _merge_resumed_config(ckpt.read_config(last), cfg)
-            cfg, tc = self.cfg, self.cfg.train
+            self.cfg, ignored = _merge_resumed_config(ckpt.read_config(last), self.cfg)
             if ignored:
                 self.info(f"resume keeps the run's own values of {', '.join(ignored)} (only "
                           f"{', '.join(RESUME_MAY_CHANGE)} may change)")
+        tc = self.cfg.train
         if self.device.type == "cuda":
             torch.backends.cudnn.deterministic = tc.deterministic
             torch.backends.cudnn.benchmark = not tc.deterministic
@@ -438,7 +452,7 @@ class Trainer:
         self._calibrate(train_ds)
 
         seed_everything(tc.seed)  # model init does not depend on what calibration consumed
-        model = self.model_builder(cfg.model).to(self.device)
+        model = self.model_builder(self.cfg.model).to(self.device)
         if not hasattr(model, "compute_loss"):
             raise FsI2PError(f"{type(model).__name__} has no compute_loss(batch, outputs)")
         self.core = model
@@ -447,147 +461,177 @@ class Trainer:
         self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.scheduler = None  # the learning rate is a function of (step, epoch): learning_rate()
         self.last_val: dict[str, float] = {}
-        step, epoch, start_batch = 0, 0, 0
-        if last is not None:
-            state = ckpt.load_checkpoint(last, model, optimizer=self.optimizer, scheduler=self.scheduler,
-                                         rank=self.dist.rank, device=self.device)
-            prog = state["progress"]
-            step, epoch, start_batch = int(prog["step"]), int(prog["epoch"]), int(prog["batch_in_epoch"])
-            self.last_val = dict(prog.get("last_val") or {})
-            if not state["rng_restored"]:
-                self.info(f"no RNG state for rank {self.dist.rank} in {last}: resumed run is not bit-exact")
-                seed_everything(derive_seed(tc.seed, step, self.dist.rank))
-            if int(prog.get("world_size", 1)) != self.dist.world_size:
-                self.info(f"world size changed {prog.get('world_size')} -> {self.dist.world_size}: the position in "
-                          f"the epoch is approximate")
-            self.info(f"resumed from {last} at step {step} (epoch {epoch + 1}, batch {start_batch})")
-        else:
+        if last is None:
             seed_everything(derive_seed(tc.seed, self.dist.rank))  # training RNG stream of this rank
-        ddp = wrap_model(model, self.dist, tc.find_unused_parameters)
+            return model, train_ds, val_ds, _Position()
+        return model, train_ds, val_ds, self._restore(last, model)
 
+    def _restore(self, last: Path, model: nn.Module) -> _Position:
+        state = ckpt.load_checkpoint(last, model, optimizer=self.optimizer, scheduler=self.scheduler,
+                                     rank=self.dist.rank, device=self.device)
+        prog = state["progress"]
+        pos = _Position(int(prog["step"]), int(prog["epoch"]), int(prog["batch_in_epoch"]))
+        self.last_val = dict(prog.get("last_val") or {})
+        if not state["rng_restored"]:
+            self.info(f"no RNG state for rank {self.dist.rank} in {last}: resumed run is not bit-exact")
+            seed_everything(derive_seed(self.cfg.train.seed, pos.step, self.dist.rank))
+        if int(prog.get("world_size", 1)) != self.dist.world_size:
+            self.info(f"world size changed {prog.get('world_size')} -> {self.dist.world_size}: the position in "
+                      f"the epoch is approximate")
+        self.info(f"resumed from {last} at step {pos.step} (epoch {pos.epoch + 1}, batch {pos.batch})")
+        return pos
+
+    def _start_run_dir(self, resumed_at: int | None) -> MetricsLogger:
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            save_config(cfg, self.run_dir / "config.yaml")
+            save_config(self.cfg, self.run_dir / "config.yaml")
             for stale in (self.run_dir / "checkpoints").glob(".tmp-*"):  # from a save that was killed
                 shutil.rmtree(stale, ignore_errors=True)
-        logger = MetricsLogger(self.run_dir, enabled=self.dist.is_main,
-                               keep_until_step=step if last is not None else None)
-        # collate after calibration: it needs the limits
-        train_collate = self.data.collate(cfg, cfg.data.train_split)
-        sampler = ResumableSampler(train_ds, self.dist.world_size, self.dist.rank, seed=tc.seed, shuffle=True)
-        val_loader = None
+        return MetricsLogger(self.run_dir, enabled=self.dist.is_main, keep_until_step=resumed_at)
+
+    # ---- the loop: fit -> train_epoch -> train_step / optimizer_step
+    def fit(self) -> TrainResult:
+        resumed = self.resume and ckpt.find_last_checkpoint(self.run_dir) is not None
+        model, train_ds, val_ds, pos = self._setup()
+        cfg, tc = self.cfg, self.cfg.train
+        self.ddp = wrap_model(model, self.dist, tc.find_unused_parameters)
+        self.logger = self._start_run_dir(pos.step if resumed else None)
+        self.train_collate = self.data.collate(cfg, cfg.data.train_split)  # after calibration: it needs the limits
+        self.sampler = ResumableSampler(train_ds, self.dist.world_size, self.dist.rank, seed=tc.seed, shuffle=True)
+        self.val_loader = None
         if val_ds is not None:
-            val_loader = self._loader(val_ds, ShardSampler(len(val_ds), self.dist.world_size, self.dist.rank),
-                                      self.data.collate(cfg, cfg.data.val_split), derive_seed(tc.seed, 3))
-        max_steps = tc.max_iterations
-        num_epochs = tc.epochs if max_steps is None else None
-        accum = tc.grad_accumulation
+            self.val_loader = self._loader(val_ds, ShardSampler(len(val_ds), self.dist.world_size, self.dist.rank),
+                                           self.data.collate(cfg, cfg.data.val_split), derive_seed(tc.seed, 3))
         self.info(f"{len(train_ds)} train / {0 if val_ds is None else len(val_ds)} val pairs, "
                   f"{self.dist.world_size} process(es) on {self.device}, effective batch "
-                  f"{self.dist.world_size * accum}, stop at "
-                  + (f"{max_steps} steps" if max_steps is not None else f"{num_epochs} epochs"))
-
-        window: dict[str, list[float]] = {}
-        window_start = time.perf_counter()
-        window_steps = 0
-        done = (max_steps is not None and step >= max_steps) or (num_epochs is not None and epoch >= num_epochs)
+                  f"{self.dist.world_size * tc.grad_accumulation}, stop at "
+                  + (f"{tc.max_iterations} steps" if tc.max_iterations is not None else f"{tc.epochs} epochs"))
+        self.window = _Window()
+        done = self._finished(pos)
         model.train()
         while not done:
-            sampler.set_epoch(epoch)
-            sampler.start = start_batch
-            train_ds.set_epoch(epoch)
-            n_total = sampler.full_length
-            loader = self._loader(train_ds, sampler, train_collate, derive_seed(tc.seed, epoch, 4))
-            bar = _Progress(self.dist.is_main, n_total, f"epoch {epoch + 1}", initial=start_batch)
-            group_sums: dict[str, float] = {}
-            j = start_batch
-            epoch_finished = True
-            for batch in loader:
-                group_start = (j // accum) * accum
-                group_size = min(accum, n_total - group_start)
-                last_in_group = j + 1 == group_start + group_size
-                batch = _to_device(batch, self.device)
-                with no_sync(ddp, skip=not last_in_group):
-                    outputs = ddp(batch)
-                    losses = model.compute_loss(batch, outputs)
-                    if "loss" not in losses:
-                        raise FsI2PError("compute_loss must return a dict with a 'loss' entry")
-                    loss = losses["loss"]
-                    if not torch.isfinite(loss.detach()).all():
-                        raise FsI2PError(f"non-finite loss at step {step + 1} (epoch {epoch + 1}, batch {j}); "
-                                         f"values: { {k: _scalar(v, k) for k, v in losses.items()} }")
-                    (loss / group_size).backward()
-                for k, v in losses.items():
-                    group_sums[k] = group_sums.get(k, 0.0) + _scalar(v, k) / group_size
-                j += 1
-                bar.update(_scalar(loss, "loss"))
-                if not last_in_group:
-                    continue
-                if tc.grad_clip_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
-                for group in self.optimizer.param_groups:
-                    group["lr"] = learning_rate(tc, step, epoch)
-                self.optimizer.step()
-                self.optimizer.zero_grad(set_to_none=True)
-                step += 1
-                window_steps += 1
-                for k, v in group_sums.items():
-                    window.setdefault(k, []).append(v)
-                group_sums = {}
-                if step % tc.log_every == 0:
-                    self._log_window(logger, window, step, epoch, window_start, window_steps)
-                    window, window_start, window_steps = {}, time.perf_counter(), 0
-                done = max_steps is not None and step >= max_steps
-                if j == n_total:
-                    break  # epoch end: handled below
-                if done:
-                    epoch_finished = False
-                    break
-                if tc.checkpoint_every is not None and step % tc.checkpoint_every == 0:
-                    self._save(["last"], self._progress(step, epoch, j))
-                _kill_hook(step)
-            bar.close()
-            start_batch = 0
-            if window_steps and (done or not epoch_finished):
-                self._log_window(logger, window, step, epoch, window_start, window_steps)
-                window, window_start, window_steps = {}, time.perf_counter(), 0
-            if not epoch_finished:  # stopped mid-epoch at max_iterations
-                self.last_val = self._validate_and_log(val_loader, logger, step, epoch)
-                self._save(["last"], self._progress(step, epoch, j))
-                logger.plot()
-                _kill_hook(step)
-                break
-            epoch += 1
-            if epoch % tc.val_every == 0 or done or (num_epochs is not None and epoch >= num_epochs):
-                self.last_val = self._validate_and_log(val_loader, logger, step, epoch - 1)
-            names = ["last"] + ([f"epoch-{epoch}"] if tc.keep_epoch_checkpoints else [])
-            self._save(names, self._progress(step, epoch, 0))
-            logger.plot()
-            _kill_hook(step)
-            if num_epochs is not None and epoch >= num_epochs:
-                done = True
-        if window_steps:
-            self._log_window(logger, window, step, max(epoch - 1, 0), window_start, window_steps)
-        logger.plot()
-        logger.close()
-        self.info(f"finished at step {step}; checkpoints in {self.run_dir / 'checkpoints'}")
-        return TrainResult(model=model, step=step, epoch=epoch, run_dir=self.run_dir, last_val=self.last_val)
+            done = self.train_epoch(train_ds, pos)
+        if self.window.steps:
+            self._log_window(pos.step, max(pos.epoch - 1, 0))
+        self.logger.plot()
+        self.logger.close()
+        self.info(f"finished at step {pos.step}; checkpoints in {self.run_dir / 'checkpoints'}")
+        return TrainResult(model=model, step=pos.step, epoch=pos.epoch, run_dir=self.run_dir, last_val=self.last_val)
 
-    def _log_window(self, logger: MetricsLogger, window: dict[str, list[float]], step: int, epoch: int,
-                    start: float, steps: int) -> None:
-        sums = {k: float(sum(v)) for k, v in window.items()}
-        counts = {k: len(v) for k, v in window.items()}
+    def _finished(self, pos: _Position) -> bool:
+        """The stopping rule: ``max_iterations`` optimizer steps when set, else ``epochs`` complete epochs."""
+        tc = self.cfg.train
+        if tc.max_iterations is not None:
+            return pos.step >= tc.max_iterations
+        return pos.epoch >= tc.epochs
+
+    def train_epoch(self, train_ds: SeededDataset, pos: _Position) -> bool:
+        """Train from ``pos`` to the end of its epoch, or to ``max_iterations`` mid-epoch; returns True when done."""
+        tc = self.cfg.train
+        self.sampler.set_epoch(pos.epoch)
+        self.sampler.start = pos.batch
+        train_ds.set_epoch(pos.epoch)
+        n_total = self.sampler.full_length
+        loader = self._loader(train_ds, self.sampler, self.train_collate, derive_seed(tc.seed, pos.epoch, 4))
+        bar = _Progress(self.dist.is_main, n_total, f"epoch {pos.epoch + 1}", initial=pos.batch)
+        group: dict[str, float] = {}
+        stopped = False
+        for batch in loader:
+            group_start = (pos.batch // tc.grad_accumulation) * tc.grad_accumulation
+            group_size = min(tc.grad_accumulation, n_total - group_start)
+            last_in_group = pos.batch + 1 == group_start + group_size
+            loss = self.train_step(batch, group, group_size, sync=last_in_group, pos=pos)
+            pos.batch += 1
+            bar.update(loss)
+            if not last_in_group:
+                continue
+            self.optimizer_step(pos)
+            self.window.add(group)
+            group = {}
+            if pos.step % tc.log_every == 0:
+                self._log_window(pos.step, pos.epoch)
+            if pos.batch == n_total:
+                break  # epoch end: handled below
+            if self._finished(pos):
+                stopped = True
+                break
+            if tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0:
+                self._save(["last"], self._progress(pos))
+            self._after_step(pos.step)
+        bar.close()
+        done = self._finished(pos)
+        if self.window.steps and (done or stopped):
+            self._log_window(pos.step, pos.epoch)
+        if stopped:  # at max_iterations, mid-epoch
+            self.last_val = self._validate_and_log(pos.step, pos.epoch)
+            self._save(["last"], self._progress(pos))
+            self.logger.plot()
+            self._after_step(pos.step)
+            return True
+        return self._end_epoch(pos, done)
+
+    def train_step(self, batch: Any, group: dict[str, float], group_size: int, *, sync: bool,
+                   pos: _Position) -> float:
+        """Forward, losses and backward of one micro-batch (gradients averaged over its accumulation group)."""
+        batch = _to_device(batch, self.device)
+        with no_sync(self.ddp, skip=not sync):
+            outputs = self.ddp(batch)
+            losses = self.core.compute_loss(batch, outputs)
+            if "loss" not in losses:
+                raise FsI2PError("compute_loss must return a dict with a 'loss' entry")
+            loss = losses["loss"]
+            if not torch.isfinite(loss.detach()).all():
+                raise FsI2PError(f"non-finite loss at step {pos.step + 1} (epoch {pos.epoch + 1}, batch {pos.batch}); "
+                                 f"values: { {k: _scalar(v, k) for k, v in losses.items()} }")
+            (loss / group_size).backward()
+        for k, v in losses.items():
+            group[k] = group.get(k, 0.0) + _scalar(v, k) / group_size
+        return _scalar(loss, "loss")
+
+    def optimizer_step(self, pos: _Position) -> None:
+        tc = self.cfg.train
+        if tc.grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.core.parameters(), tc.grad_clip_norm)
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(tc, pos.step, pos.epoch)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        pos.step += 1
+
+    def _end_epoch(self, pos: _Position, done: bool) -> bool:
+        """Validation, epoch checkpoint and curves after a complete epoch; returns True when training is done."""
+        tc = self.cfg.train
+        pos.epoch += 1
+        pos.batch = 0
+        last_epoch = tc.max_iterations is None and pos.epoch >= tc.epochs
+        if pos.epoch % tc.val_every == 0 or done or last_epoch:
+            self.last_val = self._validate_and_log(pos.step, pos.epoch - 1)
+        names = ["last"] + ([f"epoch-{pos.epoch}"] if tc.keep_epoch_checkpoints else [])
+        self._save(names, self._progress(pos))
+        self.logger.plot()
+        self._after_step(pos.step)
+        return done or last_epoch
+
+    def _after_step(self, step: int) -> None:
+        for callback in self.step_callbacks:
+            callback(step)
+
+    def _log_window(self, step: int, epoch: int) -> None:
+        w = self.window
+        sums = {k: float(sum(v)) for k, v in w.values.items()}
+        counts = {k: len(v) for k, v in w.values.items()}
         means = reduce_sums(sums, counts, self.dist)
         lr = float(self.optimizer.param_groups[0]["lr"])
-        logger.log("train", step, epoch + 1, means, lr=lr, sec_per_iter=(time.perf_counter() - start) / max(steps, 1))
+        self.logger.log("train", step, epoch + 1, means, lr=lr,
+                        sec_per_iter=(time.perf_counter() - w.start) / max(w.steps, 1))
+        self.window = _Window()
 
-    def _validate_and_log(self, loader: DataLoader | None, logger: MetricsLogger, step: int,
-                          epoch: int) -> dict[str, float]:
-        if loader is None:
+    def _validate_and_log(self, step: int, epoch: int) -> dict[str, float]:
+        if self.val_loader is None:
             return {}
         t0 = time.perf_counter()
-        values = self.validate(loader)
-        logger.log("val", step, epoch + 1, values, lr=float(self.optimizer.param_groups[0]["lr"]))
+        values = self.validate(self.val_loader)
+        self.logger.log("val", step, epoch + 1, values, lr=float(self.optimizer.param_groups[0]["lr"]))
         shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
         self.info(f"validation after epoch {epoch + 1} / step {step}: {shown} ({time.perf_counter() - t0:.1f} s)")
         return values
@@ -645,11 +689,13 @@ def _merge_resumed_config(saved: Config, given: Config) -> tuple[Config, list[st
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, *, resume: bool = False, data: DataSource | None = None,
-          model_builder: Callable[[Any], nn.Module] | None = None) -> TrainResult:
+          model_builder: Callable[[Any], nn.Module] | None = None,
+          step_callbacks: list[Callable[[int], None]] | None = None) -> TrainResult:
     """Train ``cfg`` into ``run_dir`` (single process, or one rank under torchrun). See the module docstring."""
     info = init_distributed(cfg.train.device)
     try:
-        return Trainer(cfg, run_dir, resume=resume, data=data, model_builder=model_builder, dist_info=info).fit()
+        return Trainer(cfg, run_dir, resume=resume, data=data, model_builder=model_builder, dist_info=info,
+                       step_callbacks=step_callbacks).fit()
     finally:
         cleanup(info)
 
@@ -734,15 +780,18 @@ def build_config(args: argparse.Namespace) -> Config:
 
 
 def run(args: argparse.Namespace, *, data: DataSource | None = None,
-        model_builder: Callable[[Any], nn.Module] | None = None) -> int:
+        model_builder: Callable[[Any], nn.Module] | None = None,
+        step_callbacks: list[Callable[[int], None]] | None = None) -> int:
     cfg = build_config(args)
-    train(cfg, args.out, resume=args.resume, data=data, model_builder=model_builder)
+    train(cfg, args.out, resume=args.resume, data=data, model_builder=model_builder, step_callbacks=step_callbacks)
     return 0
 
 
 def main(argv: list[str] | None = None, *, data: DataSource | None = None,
-         model_builder: Callable[[Any], nn.Module] | None = None) -> int:
-    """``fsi2p train`` with injectable data/model (tests run their stand-ins through the real CLI code)."""
+         model_builder: Callable[[Any], nn.Module] | None = None,
+         step_callbacks: list[Callable[[int], None]] | None = None) -> int:
+    """``fsi2p train`` with injectable data/model/step callbacks (tests run stand-ins through the real CLI code)."""
     from fsi2p.cli import run_subcommand
 
-    return run_subcommand("fsi2p train", add_arguments, run, argv, data=data, model_builder=model_builder)
+    return run_subcommand("fsi2p train", add_arguments, run, argv, data=data, model_builder=model_builder,
+                          step_callbacks=step_callbacks)

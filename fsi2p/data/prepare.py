@@ -571,17 +571,12 @@ def _map(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, desc: str)
         bar.close()
 
 
-def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per_fragment: int = 25,
-            min_overlap: float | None = None, voxel_size: float = 0.025, depth_scale: float = 1000.0,
-            max_depth: float = 6.0, reference: str = "middle", overlap_radius: float = 0.0375,
-            overlap_stride: int = 4, scenes: Iterable[str] | None = None, splits: str | None = None,
-            workers: int = 1, verbose: bool = True) -> dict[str, Any]:
-    """Build the 2D3D-MATR layout under ``out`` from a raw dataset (see module docstring). Returns the summary
-    that is also written to ``out/prepare.json``. Raises FsI2PError on bad input before writing any metadata."""
-    t0 = time.perf_counter()
+def check_prepare_arguments(fmt: str, raw_p: Path, out_p: Path, frames_per_fragment: int, min_overlap: float | None,
+                            voxel_size: float, depth_scale: float, max_depth: float, reference: str,
+                            overlap_radius: float, overlap_stride: int, splits: str | None) -> float:
+    """One-line errors for bad arguments, before anything is read or written; returns the overlap threshold."""
     if fmt not in FORMATS:
         raise FsI2PError(f"--format {fmt!r}: choose from {', '.join(FORMATS)}")
-    raw_p, out_p = Path(raw), Path(out)
     if not raw_p.is_dir():
         raise FsI2PError(f"--raw {raw_p}: folder not found")
     if frames_per_fragment < 1:
@@ -599,29 +594,12 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
         raise FsI2PError(f"--min-overlap must be in [0, 1], got {thr}")
     if out_p.resolve() == raw_p.resolve() or raw_p.resolve() in out_p.resolve().parents:
         raise FsI2PError(f"--out {out_p} must not be inside --raw {raw_p}")
-    scene_list = list(scenes) if scenes is not None else None
+    return thr
 
-    seqs = scan_7scenes(raw_p, scene_list) if fmt == "7scenes" else scan_rgbdv2(raw_p, scene_list, splits)
-    jobs_by_seq = [make_fragment_jobs(s, out_p, frames_per_fragment, reference, voxel_size, max_depth, depth_scale,
-                                      raw_p) for s in seqs]
-    for s, jobs in zip(seqs, jobs_by_seq):
-        if not jobs:
-            _note(f"{s.folder}: {len(s.frames)} frames < --frames-per-fragment {frames_per_fragment}; no fragments")
-    all_jobs = [j for jobs in jobs_by_seq for j in jobs]
-    if not all_jobs:
-        raise FsI2PError(f"{raw_p}: no sequence has --frames-per-fragment {frames_per_fragment} frames")
 
-    from fsi2p.data.io import atomic_path, save_pickle
-
-    for s in seqs:  # the dataset classes read K per scene folder
-        with atomic_path(out_p / "data" / s.scene / "camera-intrinsics.txt") as tmp:
-            np.savetxt(tmp, validate_intrinsics(s.K), fmt="%.10g")
-
-    states = list(_map(build_fragment, all_jobs, workers, "fragments"))
-    ov_jobs = [OverlapJob(out_p, s.scene, jobs, thr, overlap_radius, overlap_stride, max_depth)
-               for s, jobs in zip(seqs, jobs_by_seq) if jobs]
-    pair_lists = list(_map(sequence_pairs, ov_jobs, workers, "overlaps"))
-
+def _group_pairs(seqs: list[RawSequence], jobs_by_seq: list[list[FragmentJob]], pair_lists: list[list[dict]]
+                 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, dict[str, int]], dict[str, str]]:
+    """Pairs per split, fragment and pair counts per scene, and each sequence's split."""
     metadata: dict[str, list[dict[str, Any]]] = {s: [] for s in SPLITS}
     per_scene: dict[str, dict[str, int]] = {}
     split_of_seq = {}
@@ -633,8 +611,43 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
         split_of_seq[s.folder] = s.split
     for s, jobs in zip(seqs, jobs_by_seq):
         per_scene.setdefault(s.scene, {"fragments": 0, **{k: 0 for k in SPLITS}})["fragments"] += len(jobs)
+    return metadata, per_scene, split_of_seq
 
+
+def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per_fragment: int = 25,
+            min_overlap: float | None = None, voxel_size: float = 0.025, depth_scale: float = 1000.0,
+            max_depth: float = 6.0, reference: str = "middle", overlap_radius: float = 0.0375,
+            overlap_stride: int = 4, scenes: Iterable[str] | None = None, splits: str | None = None,
+            workers: int = 1, verbose: bool = True) -> dict[str, Any]:
+    """Build the 2D3D-MATR layout under ``out`` from a raw dataset (see module docstring): check -> scan -> fuse
+    fragments -> overlaps and pairs -> metadata + ``prepare.json``. Returns that summary. Raises FsI2PError on bad
+    input before writing any metadata."""
     from fsi2p import __version__
+    from fsi2p.data.io import atomic_path, save_pickle
+
+    t0 = time.perf_counter()
+    raw_p, out_p = Path(raw), Path(out)
+    thr = check_prepare_arguments(fmt, raw_p, out_p, frames_per_fragment, min_overlap, voxel_size, depth_scale,
+                                  max_depth, reference, overlap_radius, overlap_stride, splits)
+    scene_list = list(scenes) if scenes is not None else None
+    seqs = scan_7scenes(raw_p, scene_list) if fmt == "7scenes" else scan_rgbdv2(raw_p, scene_list, splits)
+    jobs_by_seq = [make_fragment_jobs(s, out_p, frames_per_fragment, reference, voxel_size, max_depth, depth_scale,
+                                      raw_p) for s in seqs]
+    for s, jobs in zip(seqs, jobs_by_seq):
+        if not jobs:
+            _note(f"{s.folder}: {len(s.frames)} frames < --frames-per-fragment {frames_per_fragment}; no fragments")
+    all_jobs = [j for jobs in jobs_by_seq for j in jobs]
+    if not all_jobs:
+        raise FsI2PError(f"{raw_p}: no sequence has --frames-per-fragment {frames_per_fragment} frames")
+
+    for s in seqs:  # the dataset classes read K per scene folder
+        with atomic_path(out_p / "data" / s.scene / "camera-intrinsics.txt") as tmp:
+            np.savetxt(tmp, validate_intrinsics(s.K), fmt="%.10g")
+    states = list(_map(build_fragment, all_jobs, workers, "fragments"))
+    ov_jobs = [OverlapJob(out_p, s.scene, jobs, thr, overlap_radius, overlap_stride, max_depth)
+               for s, jobs in zip(seqs, jobs_by_seq) if jobs]
+    pair_lists = list(_map(sequence_pairs, ov_jobs, workers, "overlaps"))
+    metadata, per_scene, split_of_seq = _group_pairs(seqs, jobs_by_seq, pair_lists)
 
     for split in SPLITS:
         save_pickle(out_p / "metadata" / f"{split}.pkl", metadata[split])

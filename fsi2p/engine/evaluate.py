@@ -629,28 +629,32 @@ def _info(message: str) -> None:
     tqdm.write(f"[fsi2p eval] {message}", file=sys.stderr)
 
 
-def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: str | os.PathLike, *,
-             split: str | None = None, pnp_backend: str | None = None, repeats: int | None = None,
-             seed: int | None = None, max_pairs: int | None = None, overrides: list[str] | tuple[str, ...] = (),
-             device: str = "auto", data: DataSource | None = None,
-             model_builder: Callable[[Any], nn.Module] | None = None, verbose: bool = True) -> dict[str, Any]:
-    """Evaluate ``checkpoint`` on ``split`` of the prepared dataset ``data_root``; write the report into ``out``.
+@dataclass
+class EvalRun:
+    """Everything one evaluation needs, loaded and checked before anything is written."""
 
-    Returns the payload of metrics.json ({"title", "settings", "summary"}). ``data`` / ``model_builder`` replace the
-    default dataset/collate and ``fsi2p.models.model.build_model`` (tests). Every input is checked before anything
-    is written; on any error nothing appears in ``out``.
-    """
-    t_start = time.perf_counter()
-    out = Path(os.path.abspath(out))  # "." has no name to stage beside
-    if out.exists() and not out.is_dir():
-        raise FsI2PError(f"--out {out}: exists and is not a folder")
-    if max_pairs is not None and max_pairs < 1:
-        raise FsI2PError(f"--max-pairs must be >= 1, got {max_pairs}")
-    if not Path(data_root).is_dir():
-        raise FsI2PError(f"--data {data_root}: dataset folder not found")
+    cfg: Config
+    split: str
+    model: nn.Module
+    loader: DataLoader
+    num_pairs: int
+    device: torch.device
+    seeds: list[int]
+    checkpoint: str
+    weights_file: Path
+    meta: dict[str, str]
+    data_root: str
+    max_pairs: int | None
+
+
+def load_evaluation(checkpoint: str | os.PathLike, data_root: str | os.PathLike, *, split: str | None = None,
+                    pnp_backend: str | None = None, repeats: int | None = None, seed: int | None = None,
+                    max_pairs: int | None = None, overrides: list[str] | tuple[str, ...] = (), device: str = "auto",
+                    data: DataSource | None = None, model_builder: Callable[[Any], nn.Module] | None = None
+                    ) -> EvalRun:
+    """The checkpoint's model and config (with the evaluation's overrides) and a loader over ``split``."""
     weights_file = ckpt.find_weights(checkpoint)
     state, stored = ckpt.load_weights(weights_file, device="cpu")
-    meta = ckpt.read_metadata(weights_file)
     cfg, split = eval_config(stored, data_root=data_root, split=split, pnp_backend=pnp_backend, repeats=repeats,
                              seed=seed, overrides=overrides)
     dev = resolve_device(device)
@@ -662,87 +666,113 @@ def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: s
                          + (f" with overlap >= {cfg.data.overlap_threshold}" if cfg.data.overlap_threshold else ""))
     if max_pairs is not None:
         dataset = Subset(dataset, range(min(max_pairs, len(dataset))))  # type: ignore[arg-type]
-    collate = _KeepGroundTruth(source.collate(view, split))
-
     model = (model_builder or default_model_builder)(cfg.model)
     ckpt.load_model_state(model, state, str(weights_file))
     model.to(dev).eval()
     if dev.type == "cuda":
         torch.backends.cudnn.deterministic = True
         torch.backends.cudnn.benchmark = False
-
-    e = cfg.eval
-    seeds = [e.seed + r for r in range(e.repeats)]
-    n = len(dataset)  # type: ignore[arg-type]
-    if verbose:
-        _info(f"{n} pair(s) of {split!r} from {data_root}; {weights_file} ({cfg.name}) on {dev}; PnP {e.pnp_backend} "
-              f"x{e.repeats} (seeds {seeds[0]}..{seeds[-1]})")
     workers = cfg.data.num_workers
     g = torch.Generator()
     g.manual_seed(derive_seed(cfg.train.seed, 6))
     # Data and model RNGs come from the config's seed, not from --seed: --seed S only picks the PnP seeds, so
     # repeat r of seed S is exactly repeat 0 of seed S + r.
     loader = DataLoader(SeededDataset(dataset, derive_seed(cfg.train.seed, 5)), batch_size=1, shuffle=False,
-                        collate_fn=collate, num_workers=workers, worker_init_fn=worker_init_fn, generator=g,
-                        prefetch_factor=2 if workers > 0 else None)
+                        collate_fn=_KeepGroundTruth(source.collate(view, split)), num_workers=workers,
+                        worker_init_fn=worker_init_fn, generator=g, prefetch_factor=2 if workers > 0 else None)
+    return EvalRun(cfg=cfg, split=split, model=model, loader=loader, num_pairs=len(dataset),  # type: ignore[arg-type]
+                   device=dev, seeds=[cfg.eval.seed + r for r in range(cfg.eval.repeats)], checkpoint=str(checkpoint),
+                   weights_file=weights_file, meta=ckpt.read_metadata(weights_file), data_root=str(data_root),
+                   max_pairs=max_pairs)
 
-    staging = out.parent / f".{out.name}.eval-tmp-{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
+
+def iterate_outcomes(run: EvalRun, staging: Path) -> tuple[list[PairOutcome], list[dict[str, Any]]]:
+    """Evaluate every pair (each under its own seed); per-pair arrays go to ``staging/pairs``."""
     outcomes: list[PairOutcome] = []
     records: list[dict[str, Any]] = []
     taken: set[str] = set()
+    bar = _progress(run.num_pairs)
+    try:
+        for i, (batch, extras) in enumerate(run.loader):
+            with seeded(derive_seed(run.cfg.train.seed, 7, i), run.device):
+                o = evaluate_batch(run.model, batch, extras, run.cfg, index=i)
+            rel = pair_file(o, taken)
+            rec = pair_record(o, rel)
+            write_pair_npz(staging / rel, o, {"seeds": run.seeds, "metrics": rec})
+            outcomes.append(o)
+            records.append(rec)
+            bar.update(1)
+            bar.set_postfix(RR=f"{np.mean([x.metrics[0]['rr'] for x in outcomes]) * 100:.1f}%")
+    finally:
+        bar.close()
+    return outcomes, records
+
+
+def summarise(run: EvalRun, outcomes: list[PairOutcome], records: list[dict[str, Any]], elapsed: float
+              ) -> dict[str, Any]:
+    """The reference's aggregation plus RANSAC repeats, coarse PIR, DLAS depths, MMD, timings and per-pair rows."""
+    summary = M.aggregate([o.metrics[0] for o in outcomes])
+    summary["repeats"] = repeat_statistics(outcomes, run.seeds)
+    summary["coarse_pir"] = pir_statistics(outcomes, summary["scene_order"])
+    summary["depths"] = depth_statistics(outcomes, run.cfg.model.policy.l_max)
+    summary["mmd"] = mmd_statistics(outcomes)
+    pnp_times = [r.timings.get("pnp", math.nan) for o in outcomes for r in o.registrations]
+    summary["timings"] = {"device": str(run.device), "model_s_mean": _finite_mean([o.t_model for o in outcomes]),
+                          "pnp_s_mean": _finite_mean(pnp_times), "elapsed_s": elapsed}
+    summary["pairs"] = records
+    return summary
+
+
+def report_settings(run: EvalRun) -> dict[str, Any]:
+    e, d = run.cfg.eval, run.cfg.data
+    return default_settings(
+        pnp_backend=e.pnp_backend, max_iterations=e.pnp_iterations, reprojection_error=e.reprojection_error,
+        confidence=e.confidence, seed=e.seed, ir_threshold=e.inlier_radius, rr_threshold=e.rmse_threshold,
+        checkpoint=run.checkpoint, weights=str(run.weights_file), config=run.cfg.name,
+        checkpoint_step=run.meta.get("fsi2p.step"), checkpoint_epoch=run.meta.get("fsi2p.epoch"),
+        split=run.split, repeats=e.repeats, seeds=run.seeds, num_correspondences=e.num_correspondences,
+        max_pairs=run.max_pairs, device=str(run.device),
+        data={"root": run.data_root, "format": d.format, "image_size": d.image_size,
+              "test_max_points": d.test_max_points, "overlap_threshold": d.overlap_threshold,
+              "neighbor_limits": d.neighbor_limits, "grayscale": d.grayscale, "depth_limit": d.depth_limit,
+              "dataset_seed": run.cfg.train.seed,
+              # pixel radii (the RANSAC threshold too) are given at this width, scaled to the image's
+              "pixel_reference_width": d.pixel_reference_width})
+
+
+def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: str | os.PathLike, *,
+             verbose: bool = True, **options: Any) -> dict[str, Any]:
+    """Evaluate ``checkpoint`` on a split of the prepared dataset ``data_root``; write the report into ``out``.
+
+    load (:func:`load_evaluation`, whose keyword ``options`` these are) -> iterate (:func:`iterate_outcomes`) ->
+    summarise (:func:`summarise`) -> write (staged beside ``out``, moved in at the end: on any error nothing
+    appears in ``out``). Returns the payload of metrics.json ({"title", "settings", "summary"}).
+    """
+    t_start = time.perf_counter()
+    out = Path(os.path.abspath(out))  # "." has no name to stage beside
+    run = load_evaluation(checkpoint, data_root, **options)
+    e = run.cfg.eval
+    if verbose:
+        _info(f"{run.num_pairs} pair(s) of {run.split!r} from {data_root}; {run.weights_file} ({run.cfg.name}) on "
+              f"{run.device}; PnP {e.pnp_backend} x{e.repeats} (seeds {run.seeds[0]}..{run.seeds[-1]})")
+    staging = out.parent / f".{out.name}.eval-tmp-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
     try:
         staging.mkdir(parents=True)
-        bar = _progress(n)
-        try:
-            for i, (batch, extras) in enumerate(loader):
-                with seeded(derive_seed(cfg.train.seed, 7, i), dev):
-                    o = evaluate_batch(model, batch, extras, cfg, index=i)
-                rel = pair_file(o, taken)
-                rec = pair_record(o, rel)
-                write_pair_npz(staging / rel, o, {"seeds": seeds, "metrics": rec})
-                outcomes.append(o)
-                records.append(rec)
-                bar.update(1)
-                bar.set_postfix(RR=f"{np.mean([x.metrics[0]['rr'] for x in outcomes]) * 100:.1f}%")
-        finally:
-            bar.close()
-
-        summary = M.aggregate([o.metrics[0] for o in outcomes])
-        summary["repeats"] = repeat_statistics(outcomes, seeds)
-        summary["coarse_pir"] = pir_statistics(outcomes, summary["scene_order"])
-        summary["depths"] = depth_statistics(outcomes, cfg.model.policy.l_max)
-        summary["mmd"] = mmd_statistics(outcomes)
-        pnp_times = [r.timings.get("pnp", math.nan) for o in outcomes for r in o.registrations]
-        summary["timings"] = {"device": str(dev), "model_s_mean": _finite_mean([o.t_model for o in outcomes]),
-                              "pnp_s_mean": _finite_mean(pnp_times), "elapsed_s": time.perf_counter() - t_start}
-        summary["pairs"] = records
-        d = cfg.data
-        settings = default_settings(
-            pnp_backend=e.pnp_backend, max_iterations=e.pnp_iterations, reprojection_error=e.reprojection_error,
-            confidence=e.confidence, seed=e.seed, ir_threshold=e.inlier_radius, rr_threshold=e.rmse_threshold,
-            checkpoint=str(checkpoint), weights=str(weights_file), config=cfg.name,
-            checkpoint_step=meta.get("fsi2p.step"), checkpoint_epoch=meta.get("fsi2p.epoch"),
-            split=split, repeats=e.repeats, seeds=seeds, num_correspondences=e.num_correspondences,
-            max_pairs=max_pairs, device=str(dev),
-            data={"root": str(data_root), "format": d.format, "image_size": d.image_size,
-                  "test_max_points": d.test_max_points, "overlap_threshold": d.overlap_threshold,
-                  "neighbor_limits": d.neighbor_limits, "grayscale": d.grayscale, "depth_limit": d.depth_limit,
-                  "dataset_seed": cfg.train.seed,
-                  # pixel radii (the RANSAC threshold too) are given at this width, scaled to the image's
-                  "pixel_reference_width": d.pixel_reference_width})
-        title = f"fsi2p eval: {cfg.name} on {split} ({Path(data_root).name})"
-        json_path, md_path = write_report(summary, staging, title=title, settings=settings)
+        outcomes, records = iterate_outcomes(run, staging)
+        summary = summarise(run, outcomes, records, time.perf_counter() - t_start)
+        title = f"fsi2p eval: {run.cfg.name} on {run.split} ({Path(data_root).name})"
+        json_path, md_path = write_report(summary, staging, title=title, settings=report_settings(run))
         md_path.write_text(md_path.read_text() + extra_markdown(summary))
         payload = json.loads(json_path.read_text())
         _commit(staging, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     if verbose:
-        m = summary["mean"]
-        _info(f"RR {m['rr'] * 100:.1f}% (repeats {summary['repeats']['mean']['rr_mean'] * 100:.1f} ± "
-              f"{summary['repeats']['mean']['rr_std'] * 100:.1f}%), IR {m['ir'] * 100:.1f}%, FMR {m['fmr'] * 100:.1f}% "
-              f"over {len(summary['scene_order'])} scene(s), {n} pair(s) -> {out / 'metrics.md'}")
+        m, rep = summary["mean"], summary["repeats"]["mean"]
+        _info(f"RR {m['rr'] * 100:.1f}% (repeats {rep['rr_mean'] * 100:.1f} ± {rep['rr_std'] * 100:.1f}%), "
+              f"IR {m['ir'] * 100:.1f}%, FMR {m['fmr'] * 100:.1f}% over {len(summary['scene_order'])} scene(s), "
+              f"{run.num_pairs} pair(s) -> {out / 'metrics.md'}")
     return payload
 
 
@@ -768,8 +798,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _accept_overrides_anywhere(parser)
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """The command line's own checks (one-line errors before anything is loaded)."""
+    out = Path(os.path.abspath(args.out))
+    if out.exists() and not out.is_dir():
+        raise FsI2PError(f"--out {out}: exists and is not a folder")
+    if args.max_pairs is not None and args.max_pairs < 1:
+        raise FsI2PError(f"--max-pairs must be >= 1, got {args.max_pairs}")
+    if not Path(args.data).is_dir():
+        raise FsI2PError(f"--data {args.data}: dataset folder not found")
+
+
 def run(args: argparse.Namespace, *, data: DataSource | None = None,
         model_builder: Callable[[Any], nn.Module] | None = None) -> int:
+    check_arguments(args)
     evaluate(args.checkpoint, args.data, args.out, split=args.split, pnp_backend=args.pnp, repeats=args.repeats,
              seed=args.seed, max_pairs=args.max_pairs, overrides=list(args.overrides), device=args.device,
              data=data, model_builder=model_builder)

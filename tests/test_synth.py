@@ -14,6 +14,7 @@ from fsi2p.data import synth_textures as tx
 from fsi2p.data.io import read_depth, read_image, read_intrinsics, read_pose
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import back_project, project, scale_intrinsics
+from fsi2p.geometry import se3
 from fsi2p.geometry.se3 import apply, inverse, quaternion_to_matrix
 
 H, W = 60, 80
@@ -109,10 +110,10 @@ def test_quaternion_round_trip():
     for _ in range(50):
         q = rng.standard_normal(4)
         R = quaternion_to_matrix(q)
-        q2 = S.matrix_to_quaternion(R)
+        q2 = se3.matrix_to_quaternion(R)
         assert q2[0] >= 0
         np.testing.assert_allclose(quaternion_to_matrix(q2), R, atol=1e-12)
-    np.testing.assert_allclose(S.matrix_to_quaternion(np.diag([1.0, -1.0, -1.0])), [0, 1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(se3.matrix_to_quaternion(np.diag([1.0, -1.0, -1.0])), [0, 1, 0, 0], atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -425,3 +426,28 @@ def test_cli_writes_rgbdv2(tmp_path, capsys):
     d = read_depth(out / "imgs/scene_01/00001-depth.png")
     assert np.all(d > 0)  # ideal sensor: no holes
     assert json.loads((out / "synth.json").read_text())["noise"] is False
+
+
+def _render_digest(out: Path) -> str:
+    """sha256 over every file's name and content (PNG pixels decoded, so the encoder version does not matter)."""
+    import hashlib
+
+    import cv2
+
+    h = hashlib.sha256()
+    for f in sorted(out.rglob("*")):
+        if f.is_file():
+            h.update(str(f.relative_to(out)).encode())
+            h.update(cv2.imread(str(f), cv2.IMREAD_UNCHANGED).tobytes() if f.suffix == ".png" else f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("fmt, digest", [
+    ("7scenes", "db8872fcdad745560738479015c55b0da42d9d7b07b9e05104b3be9c34e4da85"),
+    ("rgbdv2", "d1af97b4e94146fa8a433ad8e349edbefaa9c0b0c2a63cc3b75926d4e5f01dee"),
+])
+def test_rendered_output_is_unchanged(tmp_path, fmt, digest):
+    """Scenes, trajectories, sensor model and both disk layouts render exactly what they rendered when the
+    benchmark (SYNTH_VERSION 3) was fixed: a refactor must not move one pixel."""
+    S.generate(tmp_path / "o", fmt=fmt, scenes=2, frames=6, seed=5, height=24, width=32, sequences=2, progress=False)
+    assert _render_digest(tmp_path / "o") == digest

@@ -112,31 +112,58 @@ class MatchingConfig:
 
 
 @dataclass
+class CircleLossConfig:
+    """One weighted circle loss (reference 4): margins, optima and the log-scale lambda."""
+
+    positive_margin: float = 0.1
+    negative_margin: float = 1.4
+    positive_optimal: float = 0.1
+    negative_optimal: float = 1.4
+    scale: float = 40.0  # lambda
+    weight: float = 1.0  # in the total: coarse.weight * coarse + fine.weight * fine
+
+
+@dataclass
+class CoarseLossConfig(CircleLossConfig):
+    """The patch-level loss: bilateral-overlap thresholds and the coarse ground truth's radii (reference 3.6, 4)."""
+
+    positive_overlap: float = 0.3
+    negative_overlap: float = 0.2
+    radius_3d: float = 0.0375  # metres
+    radius_2d: float = 8.0  # pixels at data.pixel_reference_width
+
+
+@dataclass
+class FineLossConfig(CircleLossConfig):
+    """The pixel-point loss on sampled ground-truth correspondences (reference 4)."""
+
+    scale: float = 24.0
+    positive_radius_3d: float = 0.0375
+    positive_radius_2d: float = 8.0  # pixels at data.pixel_reference_width
+    negative_radius_3d: float = 0.1
+    negative_radius_2d: float = 12.0  # pixels at data.pixel_reference_width
+    max_samples: int = 256  # GT correspondences sampled per pair
+
+
+@dataclass
 class LossConfig:
     """Coarse and fine circle losses (reference 4)."""
 
-    coarse_positive_margin: float = 0.1
-    coarse_negative_margin: float = 1.4
-    coarse_positive_optimal: float = 0.1
-    coarse_negative_optimal: float = 1.4
-    coarse_scale: float = 40.0  # lambda
-    coarse_positive_overlap: float = 0.3
-    coarse_radius_3d: float = 0.0375  # bilateral-overlap radii of the coarse ground truth (reference 3.6)
-    coarse_radius_2d: float = 8.0  # pixels at data.pixel_reference_width
-    coarse_negative_overlap: float = 0.2
-    fine_positive_margin: float = 0.1
-    fine_negative_margin: float = 1.4
-    fine_positive_optimal: float = 0.1
-    fine_negative_optimal: float = 1.4
-    fine_scale: float = 24.0  # lambda
-    fine_positive_radius_3d: float = 0.0375
-    fine_positive_radius_2d: float = 8.0
-    fine_negative_radius_3d: float = 0.1
-    fine_negative_radius_2d: float = 12.0
-    fine_max_samples: int = 256  # GT correspondences sampled per pair
-    coarse_weight: float = 1.0
-    fine_weight: float = 1.0
+    coarse: CoarseLossConfig = field(default_factory=CoarseLossConfig)
+    fine: FineLossConfig = field(default_factory=FineLossConfig)
     reference_overlap_bug: bool = False  # True = negatives from min_overlap, as the reference code does
+
+
+# Flat loss keys of configs written before the loss sections were nested: read as their new names.
+LEGACY_KEYS = {f"model.loss.{level}_{n}": f"model.loss.{level}.{n}"
+               for level, names in (("coarse", ("positive_margin", "negative_margin", "positive_optimal",
+                                                "negative_optimal", "scale", "weight", "positive_overlap",
+                                                "negative_overlap", "radius_3d", "radius_2d")),
+                                    ("fine", ("positive_margin", "negative_margin", "positive_optimal",
+                                              "negative_optimal", "scale", "weight", "positive_radius_3d",
+                                              "positive_radius_2d", "negative_radius_3d", "negative_radius_2d",
+                                              "max_samples")))
+               for n in names}
 
 
 @dataclass
@@ -261,12 +288,25 @@ def config_from_dict(data: dict[str, Any], cls: type = Config, prefix: str = "")
     hints = _hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     kwargs: dict[str, Any] = {}
+    data = _nest_legacy_keys(data, prefix)
     for key, value in data.items():
         full = f"{prefix}{key}"
         if key not in hints or key not in names:
             raise FsI2PError(_unknown_key_message(full, _all_keys(cls, prefix)))
         kwargs[key] = _coerce(value, hints[key], full)
     return cls(**kwargs)
+
+
+def _nest_legacy_keys(data: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """Move keys of :data:`LEGACY_KEYS` found at this level into their nested sections (old run configs)."""
+    moved = {k: v for k, v in data.items() if f"{prefix}{k}" in LEGACY_KEYS}
+    if not moved:
+        return data
+    out = {k: v for k, v in data.items() if k not in moved}
+    for k, v in moved.items():
+        section, leaf = LEGACY_KEYS[f"{prefix}{k}"][len(prefix):].split(".")
+        out[section] = {**(out.get(section) or {}), leaf: v}
+    return out
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -556,6 +596,7 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
     known = _all_keys(Config)
     for item in overrides:
         key, raw = _parse_override(item)
+        key = LEGACY_KEYS.get(key, key)  # an old flat loss key names its new place
         parts = key.split(".")
         obj: Any = cfg
         for i, part in enumerate(parts):

@@ -21,7 +21,7 @@ def test_base_yaml_holds_the_reference_numbers():
     assert cfg.data.train_max_points == 30000 and cfg.data.gt_radius_2d == 8.0 and cfg.data.gt_radius_3d == 0.0375
     assert cfg.model.transformer.d_model == 256 and cfg.model.transformer.heads == 4
     assert cfg.model.patches.coarse_size == (24, 32) and cfg.model.patches.point_limit == 128
-    assert cfg.model.loss.coarse_scale == 40.0 and cfg.model.loss.fine_scale == 24.0
+    assert cfg.model.loss.coarse.scale == 40.0 and cfg.model.loss.fine.scale == 24.0
     assert cfg.model.interaction.window_sizes == (8, 4, 2) and cfg.model.policy.l_max == 3
     assert (cfg.train.lr, cfg.train.weight_decay, cfg.train.lr_gamma, cfg.train.seed) == (1e-4, 1e-6, 0.95, 7351)
     assert cfg.eval.pnp_iterations == 50000 and cfg.eval.reprojection_error == 8.0

@@ -13,6 +13,7 @@ from fsi2p.data import dataset as dataset_module
 from fsi2p.data.collate import CollateConfig, calibrate_neighbor_limits, collate
 from fsi2p.engine.train import learning_rate
 from fsi2p.geometry.camera import MIN_RADIUS_PX, pixel_scale, scaled_radius
+from fsi2p.models import losses as losses_module
 from fsi2p.models import model as model_module
 from fsi2p.models.model import build_model
 from toy import toy_model_config, toy_pair
@@ -31,7 +32,7 @@ def test_paper_and_cpu_small_configs_keep_the_reference_numbers():
         cfg = load_config(name)
         assert cfg.data.pixel_reference_width == 640 and cfg.data.gt_radius_2d == 8.0
         lc = cfg.model.loss
-        assert (lc.coarse_radius_2d, lc.fine_positive_radius_2d, lc.fine_negative_radius_2d) == (8.0, 8.0, 12.0)
+        assert (lc.coarse.radius_2d, lc.fine.positive_radius_2d, lc.fine.negative_radius_2d) == (8.0, 8.0, 12.0)
         assert cfg.eval.reprojection_error == 8.0
 
 
@@ -66,7 +67,7 @@ def test_loss_and_coarse_ground_truth_radii_scale_with_the_image(monkeypatch, wi
     limits = calibrate_neighbor_limits([pair.cloud], voxel_size=0.05)
     batch = collate([pair], CollateConfig(voxel_size=0.05, neighbor_limits=limits))
     assert batch.pixel_scale == pytest.approx(width / 640)
-    fine = _capture(monkeypatch, model_module, "fine_loss")
+    fine = _capture(monkeypatch, losses_module, "fine_loss")
     coarse = _capture(monkeypatch, model_module, "node_correspondences")
     torch.manual_seed(0)
     cfg = toy_model_config()
@@ -89,3 +90,19 @@ def test_learning_rate_schedules():
     assert learning_rate(it, 9, 0) == pytest.approx(1e-3)
     assert learning_rate(it, 150, 0) == pytest.approx(5e-4) and learning_rate(it, 250, 9) == pytest.approx(2.5e-4)
     assert np.isclose(learning_rate(cfg, 0, 3), 1e-4 * 0.95 ** 3)  # the reference's StepLR per epoch
+
+
+def test_old_flat_loss_keys_read_as_their_nested_names():
+    from fsi2p.config import apply_overrides, config_from_dict, config_to_dict
+
+    old = config_to_dict(load_config("base"))
+    loss = old["model"]["loss"]
+    flat = {"reference_overlap_bug": True, "coarse_scale": 30.0, "fine_max_samples": 1024, "fine_weight": 0.5,
+            "coarse_positive_overlap": 0.25}
+    old["model"]["loss"] = flat
+    cfg = config_from_dict(old)  # a run or checkpoint written before the loss sections were nested
+    assert cfg.model.loss.coarse.scale == 30.0 and cfg.model.loss.fine.max_samples == 1024
+    assert cfg.model.loss.fine.weight == 0.5 and cfg.model.loss.coarse.positive_overlap == 0.25
+    assert cfg.model.loss.reference_overlap_bug and cfg.model.loss.fine.scale == loss["fine"]["scale"]
+    cfg = apply_overrides(load_config("base"), ["model.loss.fine_max_samples=512", "model.loss.coarse.weight=2"])
+    assert cfg.model.loss.fine.max_samples == 512 and cfg.model.loss.coarse.weight == 2.0

@@ -54,28 +54,30 @@ model:
     num_correspondences: 96
     fine_topk: 1
     fine_threshold: 0.75
-  loss:                     # sec. 4
-    coarse_positive_margin: 0.1
-    coarse_negative_margin: 1.4
-    coarse_positive_optimal: 0.1
-    coarse_negative_optimal: 1.4
-    coarse_scale: 40.0
-    coarse_positive_overlap: 0.3
-    coarse_radius_3d: 0.0375  # coarse GT bilateral overlap (sec. 3.6)
-    coarse_radius_2d: 8.0     # pixels at data.pixel_reference_width
-    coarse_negative_overlap: 0.2
-    fine_positive_margin: 0.1
-    fine_negative_margin: 1.4
-    fine_positive_optimal: 0.1
-    fine_negative_optimal: 1.4
-    fine_scale: 24.0
-    fine_positive_radius_3d: 0.0375
-    fine_positive_radius_2d: 8.0
-    fine_negative_radius_3d: 0.1
-    fine_negative_radius_2d: 12.0
-    fine_max_samples: 256
-    coarse_weight: 1.0
-    fine_weight: 1.0
+  loss:                     # sec. 4: total = coarse.weight * coarse + fine.weight * fine
+    coarse:                 # patch circle loss on the (M, N) score map
+      positive_margin: 0.1
+      negative_margin: 1.4
+      positive_optimal: 0.1
+      negative_optimal: 1.4
+      scale: 40.0
+      weight: 1.0
+      positive_overlap: 0.3
+      negative_overlap: 0.2
+      radius_3d: 0.0375     # coarse GT bilateral overlap (sec. 3.6)
+      radius_2d: 8.0        # pixels at data.pixel_reference_width
+    fine:                   # pixel-point circle loss on sampled GT correspondences
+      positive_margin: 0.1
+      negative_margin: 1.4
+      positive_optimal: 0.1
+      negative_optimal: 1.4
+      scale: 24.0
+      weight: 1.0
+      positive_radius_3d: 0.0375
+      positive_radius_2d: 8.0   # pixels at data.pixel_reference_width
+      negative_radius_3d: 0.1
+      negative_radius_2d: 12.0  # pixels at data.pixel_reference_width
+      max_samples: 256
     reference_overlap_bug: false   # true = negatives read min_overlap, as the reference code does
   interaction:              # FS-I2P Focus-Sweep interaction; off = the 2D3D-MATR baseline
     enabled: false

@@ -11,6 +11,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from fsi2p.config import CircleLossConfig, CoarseLossConfig, FineLossConfig
+from fsi2p.geometry.camera import scaled_radius
 from fsi2p.models.layers import unit_distance
 
 
@@ -240,3 +242,47 @@ def fine_loss(
             hit = pos[torch.arange(pos.shape[0], device=pos.device), nn]
             recall = hit.sum().to(fdist.dtype) / (pos.any(dim=1).sum().to(fdist.dtype) + 1e-12)
     return loss, recall.detach()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The two losses as the model builds them, once, from its config
+
+
+def circle_options(cfg: CircleLossConfig) -> dict[str, float]:
+    """The keywords of :func:`circle_loss` for one loss section of the config."""
+    return dict(pos_margin=cfg.positive_margin, neg_margin=cfg.negative_margin, pos_optimal=cfg.positive_optimal,
+                neg_optimal=cfg.negative_optimal, log_scale=cfg.scale)
+
+
+class CoarseLoss:
+    """``model.loss.coarse``: the patch circle loss on the (M, N) score map and the GT patch pairs."""
+
+    def __init__(self, cfg: CoarseLossConfig, reference_overlap_bug: bool = False) -> None:
+        self.cfg, self.reference_overlap_bug = cfg, reference_overlap_bug
+
+    def ground_truth_radii(self, pixel_scale: float) -> tuple[float, float]:
+        """(r3d metres, r2d pixels at this image's scale) of the bilateral overlap."""
+        return self.cfg.radius_3d, scaled_radius(self.cfg.radius_2d, pixel_scale)
+
+    def __call__(self, similarity: Tensor, gt: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+        c = self.cfg
+        return coarse_loss_from_similarity(similarity, *gt, reference_overlap_bug=self.reference_overlap_bug,
+                                           pos_threshold=c.positive_overlap, neg_threshold=c.negative_overlap,
+                                           **circle_options(c))
+
+
+class FineLoss:
+    """``model.loss.fine``: the pixel-point circle loss on sampled GT correspondences, and the fine recall."""
+
+    def __init__(self, cfg: FineLossConfig) -> None:
+        self.cfg = cfg
+
+    def __call__(self, img_feats_f: Tensor, pcd_feats_f: Tensor, corr_pixels: Tensor, corr_indices: Tensor,
+                 img_points: Tensor, pcd_points_cam: Tensor, pcd_pixels: Tensor, pixel_scale: float = 1.0
+                 ) -> tuple[Tensor, Tensor]:
+        c = self.cfg
+        return fine_loss(img_feats_f, pcd_feats_f, corr_pixels, corr_indices, img_points, pcd_points_cam, pcd_pixels,
+                         max_samples=c.max_samples, pos_radius_3d=c.positive_radius_3d,
+                         neg_radius_3d=c.negative_radius_3d,
+                         pos_radius_2d=scaled_radius(c.positive_radius_2d, pixel_scale),
+                         neg_radius_2d=scaled_radius(c.negative_radius_2d, pixel_scale), **circle_options(c))

@@ -24,10 +24,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsi2p.config import ModelConfig
-from fsi2p.geometry.camera import back_project, scaled_radius
+from fsi2p.geometry.camera import back_project
 from fsi2p.models.image_backbone import ImageBackbone
 from fsi2p.models.layers import gather_padded
-from fsi2p.models.losses import coarse_loss_from_similarity, fine_loss
+from fsi2p.models.losses import CoarseLoss, FineLoss
 from fsi2p.models.matching import coarse_matching_scores, fine_matching, unique_pairs
 from fsi2p.models.patches import (apply_transform, gather_image_patches, node_correspondences,
                                   patchify, pixel_grid, point_to_node_partition, render)
@@ -69,6 +69,8 @@ class I2PModel(nn.Module):
         self.pyramid = FeaturePyramid(t.d_model, p.num_levels)
         self.level_sizes = FeaturePyramid.level_sizes(tuple(p.coarse_size), p.num_levels)
         self.interaction = build_interaction(cfg, self.level_sizes)
+        self.coarse_loss = CoarseLoss(cfg.loss.coarse, cfg.loss.reference_overlap_bug)
+        self.fine_loss = FineLoss(cfg.loss.fine)
         self.dino = None  # built last, so every other module's initialisation is the ResNet-only model's
         if b.image_encoder == "dinov2":
             from fsi2p.models.dinov2 import build_dinov2_encoder  # frozen ViT from local weights
@@ -188,7 +190,7 @@ class I2PModel(nn.Module):
     def ground_truth_patches(self, batch: Any, out: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Bilateral-overlap patch correspondences of all levels (image indices with level offsets).
 
-        Radii: ``loss.coarse_radius_3d`` metres and ``loss.coarse_radius_2d`` px at the reference width, scaled by
+        Radii: ``loss.coarse.radius_3d`` metres and ``loss.coarse.radius_2d`` px at the reference width, scaled by
         ``batch.pixel_scale``.
         """
         T = batch.transform
@@ -200,14 +202,14 @@ class I2PModel(nn.Module):
         knn_idx, knn_masks = out["pcd_node_knn_indices"], out["pcd_node_knn_masks"]
         pcd_points = gather_padded(pcd_cam, knn_idx, 1e10)  # index N = padding, far away in 3D and 2D
         pcd_pixels = gather_padded(pcd_pix, knn_idx, 1e10)
+        r3d, r2d = self.coarse_loss.ground_truth_radii(batch.pixel_scale)
         results = []
         for level, idx in enumerate(patches.pixel_indices):
             pts, pix, msk, node_msk = gather_image_patches(out["img_points"], img_pixels, out["img_masks"], idx)
             lo, hi = patches.offsets[level], patches.offsets[level + 1]
             node_msk = node_msk & patches.node_masks[lo:hi]
             i, j, ri, rp = node_correspondences(pts, pix, msk, pcd_points, pcd_pixels, knn_masks, node_msk,
-                                                out["pcd_node_masks"], r3d=self.cfg.loss.coarse_radius_3d,
-                                                r2d=scaled_radius(self.cfg.loss.coarse_radius_2d, batch.pixel_scale))
+                                                out["pcd_node_masks"], r3d=r3d, r2d=r2d)
             results.append((i + lo, j, ri, rp))
         return tuple(torch.cat([r[k] for r in results]) for k in range(4))  # type: ignore[return-value]
 
@@ -218,24 +220,13 @@ class I2PModel(nn.Module):
             raise ValueError("training needs depth, transform and ground-truth correspondences in the batch")
         with torch.no_grad():
             gt = self.ground_truth_patches(batch, out)
-        coarse = coarse_loss_from_similarity(
-            out["similarity"], *gt, reference_overlap_bug=lc.reference_overlap_bug,
-            pos_threshold=lc.coarse_positive_overlap, neg_threshold=lc.coarse_negative_overlap,
-            pos_margin=lc.coarse_positive_margin, neg_margin=lc.coarse_negative_margin,
-            pos_optimal=lc.coarse_positive_optimal, neg_optimal=lc.coarse_negative_optimal,
-            log_scale=lc.coarse_scale)
+        coarse = self.coarse_loss(out["similarity"], gt)
         height, width = batch.image.shape[-2:]
         pcd_cam = apply_transform(batch.points[0], batch.transform)
-        fine, f_recall = fine_loss(
-            out["img_feats_f"], out["pcd_feats_f"], batch.corr_pixels, batch.corr_indices,
-            out["img_points"].reshape(height, width, 3), pcd_cam, render(pcd_cam, batch.K),
-            max_samples=lc.fine_max_samples,
-            pos_radius_3d=lc.fine_positive_radius_3d, neg_radius_3d=lc.fine_negative_radius_3d,
-            pos_radius_2d=scaled_radius(lc.fine_positive_radius_2d, batch.pixel_scale),
-            neg_radius_2d=scaled_radius(lc.fine_negative_radius_2d, batch.pixel_scale),
-            pos_margin=lc.fine_positive_margin, neg_margin=lc.fine_negative_margin,
-            pos_optimal=lc.fine_positive_optimal, neg_optimal=lc.fine_negative_optimal, log_scale=lc.fine_scale)
-        matching = lc.coarse_weight * coarse + lc.fine_weight * fine
+        fine, f_recall = self.fine_loss(out["img_feats_f"], out["pcd_feats_f"], batch.corr_pixels, batch.corr_indices,
+                                        out["img_points"].reshape(height, width, 3), pcd_cam,
+                                        render(pcd_cam, batch.K), batch.pixel_scale)
+        matching = lc.coarse.weight * coarse + lc.fine.weight * fine
         losses = {"loss": matching, "coarse_loss": coarse.detach(), "fine_loss": fine.detach(),
                   "fine_recall": f_recall.detach(), "gt_patch_pairs": torch.tensor(float(gt[0].numel()))}
         if self.interaction is not None and hasattr(self.interaction, "policy_loss"):

@@ -1,5 +1,5 @@
 """Learning curves of training runs: test RR / IR / FMR / coarse PIR of evaluated checkpoints against optimizer steps
-and CPU hours. Writes JSON + Markdown + PNG.
+and CPU hours. Writes JSON + Markdown + PNG. RR is the mean over the evaluation's RANSAC seeds (``--repeats``).
 
     python benchmarks/learning_curves.py --runs runs/seen-a runs/tum-scratch --evals 'eval-[0-9]*' \
         --out benchmarks/results/learning-curves
@@ -53,7 +53,8 @@ def eval_point(folder: Path, curve: list[tuple[int, float]]) -> dict[str, Any]:
     rep = s.get("repeats", {}).get("mean", {})
     data = settings.get("data") or {}
     return {"eval": folder.name, "step": step, "cpu_hours": hours_at(curve, step),
-            "rr": s["mean"]["rr"], "rr_std": rep.get("rr_std", 0.0), "repeats": len(rep.get("rr_values", [1])),
+            "rr": rep.get("rr_mean", s["mean"]["rr"]), "rr_std": rep.get("rr_std", 0.0),
+            "repeats": len(rep.get("rr_values", [1])),
             "ir": s["mean"]["ir"], "fmr": s["mean"]["fmr"], "pir": (s.get("coarse_pir") or {}).get("mean"),
             "rre": s["mean"].get("rre_mean"), "rte": s["mean"].get("rte_mean"), "pairs": s["mean"]["num_pairs"],
             "ransac_px_at_reference": settings.get("pnp", {}).get("reprojection_error_px"),

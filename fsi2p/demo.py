@@ -5,7 +5,7 @@ from them exactly as from a raw 7-Scenes download, and registers each pair with 
 (``fsi2p/assets/demo.safetensors``; how it was trained, on what and its test metrics: ``fsi2p/assets/demo.json``,
 whose ``protocol`` picks the frames):
 
-- ``seen-rooms`` (the 7-Scenes protocol): the test sequence (5) of rooms ``synth_00`` and ``synth_01`` of the
+- ``seen-rooms`` (the 7-Scenes protocol): the test sequence (5) of the first rooms (the card's ``demo_rooms``) of the
   seen-rooms benchmark (``fsi2p synth --preset seen-rooms``): rooms the model was trained in, views it never saw. The
   pairs are exactly that benchmark's test pairs of those rooms.
 - ``unseen-rooms`` (RGB-D V2-like): two rooms no model was trained in (seed ``--seed``).
@@ -37,23 +37,25 @@ DEMO_FRAMES = 50  # per room, one sequence (unseen-rooms protocol)
 FRAMES_PER_FRAGMENT = 10  # unseen rooms; the seen-rooms protocol uses the benchmark's own preparation
 SPLITS = ("train", "val", "test")
 PROTOCOLS = {
-    "seen-rooms": "seen rooms, unseen sequences (7-Scenes protocol): test sequence 5 of seen-rooms benchmark rooms "
-                  "synth_00 and synth_01, views the model never saw of rooms it was trained in",
+    "seen-rooms": "seen rooms, unseen sequences (7-Scenes protocol): test sequence 5 of seen-rooms benchmark "
+                  "room(s) {rooms}, views the model never saw of rooms it was trained in",
     "unseen-rooms": "unseen rooms (RGB-D V2-like): two rooms no model was trained in",
 }
 SEEN_ROOMS_PREPARE = {"frames_per_fragment": 25, "min_overlap": 0.3}  # as docs/results.md prepares the benchmark
 
 
-def card_protocol(checkpoint: str | None) -> str:
-    """The protocol of the shipped model's card (``unseen-rooms`` for another checkpoint or an old card)."""
+def card_demo(checkpoint: str | None) -> tuple[str, int]:
+    """(protocol, seen rooms to render) of the shipped model's card; another checkpoint or an old card:
+    (``unseen-rooms``, 2)."""
     from fsi2p.api import DEMO_CHECKPOINT
 
     card = DEMO_CHECKPOINT.with_suffix(".json")
     if checkpoint is not None or not card.is_file():
-        return "unseen-rooms"
+        return "unseen-rooms", DEMO_ROOMS
     import json
 
-    return str(json.loads(card.read_text()).get("protocol", "unseen-rooms"))
+    data = json.loads(card.read_text())
+    return str(data.get("protocol", "unseen-rooms")), int(data.get("demo_rooms", DEMO_ROOMS))
 
 
 def render_seen_rooms_test(raw: Path, rooms: int = DEMO_ROOMS) -> None:
@@ -102,8 +104,9 @@ def _prepare(args: argparse.Namespace, out: Path) -> Path:
         if not raw.is_dir():
             raise FsI2PError(f"--data {raw}: not a folder")
     elif args.protocol == "seen-rooms":
-        print(f"[demo] protocol: {PROTOCOLS['seen-rooms']}; rendering them into {raw}")
-        render_seen_rooms_test(raw)
+        rooms = ", ".join(f"synth_{i:02d}" for i in range(args.rooms))
+        print(f"[demo] protocol: {PROTOCOLS['seen-rooms'].format(rooms=rooms)}; rendering them into {raw}")
+        render_seen_rooms_test(raw, rooms=args.rooms)
         options = dict(SEEN_ROOMS_PREPARE)
     else:
         print(f"[demo] protocol: {PROTOCOLS['unseen-rooms']}; rendering them (240x320, seed {args.seed}) into {raw}")
@@ -196,8 +199,9 @@ def run(args: argparse.Namespace) -> int:
     have_model = args.checkpoint is not None or DEMO_CHECKPOINT.is_file()
     if args.checkpoint is not None and not Path(args.checkpoint).exists():
         raise FsI2PError(f"--checkpoint {args.checkpoint}: no such file or folder")
+    protocol, args.rooms = card_demo(args.checkpoint)
     if args.protocol is None:
-        args.protocol = card_protocol(args.checkpoint)
+        args.protocol = protocol
     out = Path(args.out)
     _out_folder(out)
     prepared = _prepare(args, out)

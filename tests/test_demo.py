@@ -115,6 +115,8 @@ def test_export_half_keeps_config_and_halves_the_file(toy_ckpt, tmp_path, capsys
     assert "fp16" in capsys.readouterr().out
     full, cfg_full = ckpt.load_weights(toy_ckpt)
     half, cfg_half = ckpt.load_weights(out)
+    assert cfg_half.data.root is None and cfg_half.train.init_checkpoint is None  # no paths of the training machine
+    cfg_half.data.root = cfg_full.data.root
     assert cfg_half == cfg_full and set(half) == set(full)
     for k, v in full.items():
         if v.is_floating_point():
@@ -126,9 +128,48 @@ def test_export_half_keeps_config_and_halves_the_file(toy_ckpt, tmp_path, capsys
     assert next(reg.model.parameters()).dtype == torch.float32
 
 
+def test_export_stores_eval_settings(toy_ckpt, tmp_path):
+    from fsi2p.engine import checkpoint as ckpt
+
+    out = tmp_path / "tuned.safetensors"
+    assert cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(out), "eval.reprojection_error=20"]) == 0
+    assert ckpt.read_config(out).eval.reprojection_error == 20.0
+    assert len(ckpt.read_metadata(out)["exported_from"].split("/")) <= 3  # the last path parts only
+
+
 @pytest.mark.parametrize("out, message", [("w.pt", "must end in .safetensors"), ("dir.safetensors", "is a folder")])
 def test_export_user_errors(toy_ckpt, tmp_path, out, message, capsys):
     (tmp_path / "dir.safetensors").mkdir()
     rc = cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(tmp_path / out)])
     err = capsys.readouterr().err
     assert rc == 2 and message in err and err.count("\n") == 1
+    rc = cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(tmp_path / "x.safetensors"), "data.root=x"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "eval.* overrides only" in err and err.count("\n") == 1
+
+
+def test_demo_seen_rooms_protocol_renders_the_test_sequence(toy_ckpt, tmp_path, capsys, monkeypatch):
+    from fsi2p.data import synth as S
+
+    monkeypatch.setattr(S, "SEEN_ROOMS", dict(S.SEEN_ROOMS, frames_per_sequence=30, height=96, width=128))
+    monkeypatch.setattr("fsi2p.demo.SEEN_ROOMS_PREPARE", {"frames_per_fragment": 5, "min_overlap": 0.3})
+    out = tmp_path / "demo"
+    rc = cli.main(["demo", "--checkpoint", str(toy_ckpt), "--protocol", "seen-rooms", "--pairs", "2",
+                   "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "protocol: seen rooms, unseen sequences" in text
+    report = json.loads((out / "demo.json").read_text())
+    assert report["protocol"] == "seen-rooms"
+    assert all("/seq-05/" in row["image"] and row["scene"] in ("synth_00", "synth_01") for row in report["pairs"])
+
+
+def test_card_names_the_demo_protocol(monkeypatch, tmp_path):
+    from fsi2p import demo
+
+    assert demo.card_demo("some/other.safetensors") == ("unseen-rooms", demo.DEMO_ROOMS)
+    fake = tmp_path / "demo.safetensors"
+    fake.write_bytes(b"")
+    (tmp_path / "demo.json").write_text(json.dumps({"protocol": "seen-rooms", "demo_rooms": 1}))
+    monkeypatch.setattr(api, "DEMO_CHECKPOINT", fake)
+    assert demo.card_demo(None) == ("seen-rooms", 1)

@@ -1,6 +1,6 @@
 """``fsi2p prepare``: raw 7-Scenes / RGB-D Scenes V2 frames -> 2D3D-MATR image/fragment pairs.
 
-Writes exactly the layout 2D3D-MATR's datasets read (docs/data.md; 2d3dmatr-reference.md §1)::
+Writes exactly the layout 2D3D-MATR's datasets read (docs/data.md)::
 
     OUT/data/<scene>/camera-intrinsics.txt              3x3 K
     OUT/data/<scene>/seq-XX/{color,depth,cloud}_NNN.*   7-Scenes (NNN = fragment index)

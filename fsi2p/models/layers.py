@@ -1,4 +1,4 @@
-"""Shared building blocks of the 2D3D-MATR backbones (spec ``2d3dmatr-reference.md`` §3, "General conventions").
+"""Shared building blocks of the 2D3D-MATR backbones (as in its released code).
 
 - GroupNorm everywhere, with the group count from :func:`group_norm_groups`.
 - LeakyReLU with ``negative_slope = 0.2``.

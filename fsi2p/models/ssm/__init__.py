@@ -3,7 +3,7 @@
 ``selective_scan`` (mamba_ssm layout, plus h0) dispatches to ``ref`` / ``torch`` / ``fused`` (numba, CPU) /
 ``chunked`` (pure PyTorch, GPU-minded) / ``mamba_ssm`` (CUDA, if installed); see :mod:`fsi2p.models.ssm.ops`.
 Blocks: :class:`MambaBlock`, :class:`SS2D` (VMamba cross-scan), :class:`VSSBlock`, :class:`VSSLayer`,
-:class:`VSSBlock1D`. Spec: the shared ssm-reference.md (math, shapes, ambiguities).
+:class:`VSSBlock1D`. Math and shapes: Mamba (Gu & Dao, 2023) and VMamba (Liu et al., 2024); the readings we chose are in docs/architecture.md.
 """
 
 from fsi2p.models.ssm.blocks import (

@@ -1,4 +1,4 @@
-"""Mamba-1 block, VMamba's SS2D and the VSS blocks built on them (ssm-reference.md §1.2-1.3, §3, §5.2).
+"""Mamba-1 block, VMamba's SS2D and the VSS blocks built on them (Mamba-1; VMamba v0).
 
 Our own code after the designs of Mamba (Gu & Dao 2023, state-spaces/mamba ``mamba_simple.py``) and VMamba
 (Liu et al. 2024, MzeroMiko/VMamba ``vmamba.py``, v0 "vanilla" configuration).
@@ -49,7 +49,7 @@ def inverse_softplus_dt(
 
 
 def _no_weight_decay(p: nn.Parameter) -> nn.Parameter:
-    p._no_weight_decay = True  # type: ignore[attr-defined]  # read by optimiser set-up (ssm-reference.md §2.6)
+    p._no_weight_decay = True  # type: ignore[attr-defined]  # Mamba convention: excluded from weight decay
     return p
 
 

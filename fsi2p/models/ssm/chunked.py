@@ -1,6 +1,6 @@
 """Chunked two-pass selective scan in pure PyTorch (``backend="chunked"``), for GPUs without mamba_ssm.
 
-Variant (b') of ssm-reference.md §2.1, the stable form of the chunked scan. Split L into nc chunks of T steps:
+The stable form of the chunked scan. Split L into nc chunks of T steps:
 
 1. Within every chunk at once, from a zero state: ``H_t = dA_t ⊙ H_{t-1} + x_t`` — a loop of T steps over
    (b, nc, E, N) slices, so each step is one big kernel on a GPU.

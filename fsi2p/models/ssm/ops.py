@@ -10,7 +10,7 @@
 | ``auto``    |                  | CUDA: mamba_ssm if usable and no h0, else chunked;                      |
 |             |                  | CPU: fused if numba imports, else torch                                 |
 
-Aliases: ``seq`` = torch, ``cuda`` = mamba_ssm (the names used in ssm-reference.md).
+Aliases: ``seq`` = torch, ``cuda`` = mamba_ssm.
 Every backend computes in fp32 (fp64 for fp64 inputs) with autocast disabled, and returns y in u's dtype.
 """
 
@@ -37,7 +37,7 @@ _MAMBA: Callable | bool | None = None  # None: not tried yet; False: unusable
 def mamba_ssm_fn() -> Callable | None:
     """mamba_ssm's ``selective_scan_fn`` if the package imports and its CUDA extension is built, else None.
 
-    Guarded (ssm-reference.md §2.5): the module imports triton at import time, and newer releases keep
+    Guarded: the module imports triton at import time, and newer releases keep
     ``selective_scan_cuda`` optional (None unless installed with ``MAMBA_KEEP_CUDA_BUILD=TRUE``)."""
     global _MAMBA
     if _MAMBA is None:

@@ -10,7 +10,7 @@ Math (Mamba-1, Gu & Dao 2023; mamba_ssm's ``selective_scan_ref`` layout), per ba
 B/C may be grouped, (b, G, N, L): channel d uses group d // (E / G) (contiguous blocks, as mamba_ssm and VMamba).
 The oracle is a plain loop over t with no tricks; it is exact to rounding in the compute dtype (fp64 in tests).
 The loop reads time slices through ``unbind`` rather than indexing so its autograd backward stays O(L), not O(L^2)
-(ssm-reference.md §2.1 pitfall) and the oracle stays usable at benchmark lengths.
+(a known pitfall of the closed form) and the oracle stays usable at benchmark lengths.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Sequential pure-PyTorch selective scan (``backend="torch"``): correct for training on any device, with autograd.
 
-Variant (a) of ssm-reference.md §2.1: precompute ``dA = exp(dt ⊗ A)`` and ``x = (dt·u) ⊗ B`` as (b, L, E, N), run
+The direct form: precompute ``dA = exp(dt ⊗ A)`` and ``x = (dt·u) ⊗ B`` as (b, L, E, N), run
 ``h = dA_t ⊙ h + x_t`` over ``unbind(1)`` slices (indexing instead would make the backward O(L^2)), stack the
 states once, and read y with one einsum. Memory: about 3·b·L·E·N elements kept for autograd.
 """

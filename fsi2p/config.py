@@ -155,15 +155,9 @@ class LossConfig:
 
 
 # Flat loss keys of configs written before the loss sections were nested: read as their new names.
-LEGACY_KEYS = {f"model.loss.{level}_{n}": f"model.loss.{level}.{n}"
-               for level, names in (("coarse", ("positive_margin", "negative_margin", "positive_optimal",
-                                                "negative_optimal", "scale", "weight", "positive_overlap",
-                                                "negative_overlap", "radius_3d", "radius_2d")),
-                                    ("fine", ("positive_margin", "negative_margin", "positive_optimal",
-                                              "negative_optimal", "scale", "weight", "positive_radius_3d",
-                                              "positive_radius_2d", "negative_radius_3d", "negative_radius_2d",
-                                              "max_samples")))
-               for n in names}
+LEGACY_KEYS = {f"model.loss.{level}_{f.name}": f"model.loss.{level}.{f.name}"
+               for level, section in (("coarse", CoarseLossConfig), ("fine", FineLossConfig))
+               for f in dataclasses.fields(section)}
 
 
 @dataclass

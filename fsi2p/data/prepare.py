@@ -623,6 +623,7 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
     fragments -> overlaps and pairs -> metadata + ``prepare.json``. Returns that summary. Raises FsI2PError on bad
     input before writing any metadata."""
     from fsi2p import __version__
+    from fsi2p.atomic import write_text
     from fsi2p.data.io import atomic_path, save_pickle
 
     t0 = time.perf_counter()
@@ -667,8 +668,7 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
         "points_per_fragment": {"min": int(npts.min()), "median": float(np.median(npts)), "max": int(npts.max())},
         "elapsed_s": round(time.perf_counter() - t0, 3),
     }
-    with atomic_path(out_p / "prepare.json") as tmp:
-        Path(tmp).write_text(json.dumps(summary, indent=2))
+    write_text(out_p / "prepare.json", json.dumps(summary, indent=2))
     if verbose:
         print(format_counts(summary))
     return summary

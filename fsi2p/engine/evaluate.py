@@ -60,6 +60,7 @@ from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_cor
 from fsi2p.engine.train import (DataSource, SeededDataset, _accept_overrides_anywhere, default_data_source,
                                 default_model_builder, derive_seed, seeded, worker_init_fn)
 from fsi2p.errors import FsI2PError
+from fsi2p.atomic import replace_folder
 from fsi2p.geometry import metrics as M
 from fsi2p.geometry.camera import scaled_radius
 from fsi2p.geometry.pnp import PNP_BACKENDS
@@ -602,11 +603,7 @@ def _commit(staging: Path, out: Path) -> None:
         if not src.exists():
             continue
         if dst.is_dir() and not dst.is_symlink():
-            old = out / f".old-{name}"
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(dst, old)
-            os.replace(src, dst)
-            shutil.rmtree(old, ignore_errors=True)
+            replace_folder(src, dst)
         else:
             os.replace(src, dst)
     shutil.rmtree(staging, ignore_errors=True)

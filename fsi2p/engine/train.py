@@ -1,4 +1,4 @@
-"""Trainer: Adam + StepLR, epochs or iterations, validation, gradient accumulation, DDP, exact resume.
+"""Trainer: Adam with a per-epoch or per-step decaying lr, epochs or iterations, validation, gradient accumulation, DDP, exact resume.
 
 ``fsi2p train --config CFG --data DIR --out RUN [key=value ...] [--resume] [--max-iterations N]``
 (or ``torchrun --nproc_per_node N -m fsi2p.train ...`` for DDP).
@@ -391,7 +391,7 @@ class Trainer:
         barrier(self.dist)
         if self.dist.is_main:
             ckpt.write_checkpoint_files(tmp, model=self.core, cfg=self.cfg, optimizer=self.optimizer,
-                                        scheduler=self.scheduler, progress=progress)
+                                        scheduler=None, progress=progress)
             for name in names[1:]:
                 extra = root / f".tmp-{name}"
                 if extra.exists():
@@ -459,16 +459,15 @@ class Trainer:
         if last is None and tc.init_checkpoint:
             self._initialise(model, tc.init_checkpoint)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-        self.scheduler = None  # the learning rate is a function of (step, epoch): learning_rate()
         self.last_val: dict[str, float] = {}
+        self.resumed = last is not None  # the lr needs no scheduler state: it is learning_rate(step, epoch)
         if last is None:
             seed_everything(derive_seed(tc.seed, self.dist.rank))  # training RNG stream of this rank
             return model, train_ds, val_ds, _Position()
         return model, train_ds, val_ds, self._restore(last, model)
 
     def _restore(self, last: Path, model: nn.Module) -> _Position:
-        state = ckpt.load_checkpoint(last, model, optimizer=self.optimizer, scheduler=self.scheduler,
-                                     rank=self.dist.rank, device=self.device)
+        state = ckpt.load_checkpoint(last, model, optimizer=self.optimizer, rank=self.dist.rank, device=self.device)
         prog = state["progress"]
         pos = _Position(int(prog["step"]), int(prog["epoch"]), int(prog["batch_in_epoch"]))
         self.last_val = dict(prog.get("last_val") or {})
@@ -491,11 +490,10 @@ class Trainer:
 
     # ---- the loop: fit -> train_epoch -> train_step / optimizer_step
     def fit(self) -> TrainResult:
-        resumed = self.resume and ckpt.find_last_checkpoint(self.run_dir) is not None
         model, train_ds, val_ds, pos = self._setup()
         cfg, tc = self.cfg, self.cfg.train
         self.ddp = wrap_model(model, self.dist, tc.find_unused_parameters)
-        self.logger = self._start_run_dir(pos.step if resumed else None)
+        self.logger = self._start_run_dir(pos.step if self.resumed else None)
         self.train_collate = self.data.collate(cfg, cfg.data.train_split)  # after calibration: it needs the limits
         self.sampler = ResumableSampler(train_ds, self.dist.world_size, self.dist.rank, seed=tc.seed, shuffle=True)
         self.val_loader = None
@@ -568,7 +566,7 @@ class Trainer:
             self.logger.plot()
             self._after_step(pos.step)
             return True
-        return self._end_epoch(pos, done)
+        return self._end_epoch(pos)
 
     def train_step(self, batch: Any, group: dict[str, float], group_size: int, *, sync: bool,
                    pos: _Position) -> float:
@@ -598,19 +596,19 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         pos.step += 1
 
-    def _end_epoch(self, pos: _Position, done: bool) -> bool:
+    def _end_epoch(self, pos: _Position) -> bool:
         """Validation, epoch checkpoint and curves after a complete epoch; returns True when training is done."""
         tc = self.cfg.train
         pos.epoch += 1
         pos.batch = 0
-        last_epoch = tc.max_iterations is None and pos.epoch >= tc.epochs
-        if pos.epoch % tc.val_every == 0 or done or last_epoch:
+        done = self._finished(pos)
+        if pos.epoch % tc.val_every == 0 or done:
             self.last_val = self._validate_and_log(pos.step, pos.epoch - 1)
         names = ["last"] + ([f"epoch-{pos.epoch}"] if tc.keep_epoch_checkpoints else [])
         self._save(names, self._progress(pos))
         self.logger.plot()
         self._after_step(pos.step)
-        return done or last_epoch
+        return done
 
     def _after_step(self, step: int) -> None:
         for callback in self.step_callbacks:

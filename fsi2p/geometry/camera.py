@@ -92,6 +92,13 @@ def back_project(depth: Any, K: Any, depth_limit: float | None = None) -> tuple[
     return np.stack([x, y, z], axis=-1).astype(np.float32), valid
 
 
+def pixel_grid(height: int, width: int, device: Any = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(H, W, 2) pixel coordinates ``(u, v)``: ``grid[v, u] = (u, v)``."""
+    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype),
+                          torch.arange(width, device=device, dtype=dtype), indexing="ij")
+    return torch.stack([u, v], dim=-1)
+
+
 def _back_project_torch(depth: torch.Tensor, K: Any, depth_limit: float | None) -> tuple[torch.Tensor, torch.Tensor]:
     if depth.dim() != 2:
         raise FsI2PError(f"depth must be (H, W), got shape {tuple(depth.shape)}")
@@ -101,10 +108,9 @@ def _back_project_torch(depth: torch.Tensor, K: Any, depth_limit: float | None) 
     if depth_limit is not None:
         valid &= depth <= depth_limit
     z = torch.where(valid, depth, torch.zeros_like(depth))
-    v, u = torch.meshgrid(torch.arange(depth.shape[0], device=depth.device, dtype=depth.dtype),
-                          torch.arange(depth.shape[1], device=depth.device, dtype=depth.dtype), indexing="ij")
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
+    grid = pixel_grid(depth.shape[0], depth.shape[1], device=depth.device, dtype=depth.dtype)
+    x = (grid[..., 0] - K[0, 2]) * z / K[0, 0]
+    y = (grid[..., 1] - K[1, 2]) * z / K[1, 1]
     return torch.stack([x, y, z], dim=-1), valid
 
 

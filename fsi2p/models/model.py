@@ -24,13 +24,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsi2p.config import ModelConfig
-from fsi2p.geometry.camera import back_project
+from fsi2p.geometry.camera import back_project, pixel_grid
 from fsi2p.models.image_backbone import ImageBackbone
 from fsi2p.models.layers import gather_padded
 from fsi2p.models.losses import CoarseLoss, FineLoss
 from fsi2p.models.matching import coarse_matching_scores, fine_matching, unique_pairs
 from fsi2p.models.patches import (apply_transform, gather_image_patches, node_correspondences,
-                                  patchify, pixel_grid, point_to_node_partition, render)
+                                  patchify, point_to_node_partition, render)
 from fsi2p.models.point_backbone import PointBackbone
 from fsi2p.models.transformer import FeaturePyramid, FusionModule, tokens_to_map
 

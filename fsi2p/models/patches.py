@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from fsi2p.errors import FsI2PError
+from fsi2p.geometry.camera import pixel_grid  # noqa: F401 - the patch code's pixel coordinates
 from fsi2p.models.layers import DEFAULT_MAX_ELEMENTS
 
 # Default number of elements one chunk of a dense distance tensor may hold (~64 MiB in float32).
@@ -26,14 +27,6 @@ from fsi2p.models.layers import DEFAULT_MAX_ELEMENTS
 def _as_tensor_like(K, ref: Tensor) -> Tensor:
     """K (3, 3) (array or tensor) as a tensor with ref's dtype and device."""
     return torch.as_tensor(K, dtype=ref.dtype if ref.is_floating_point() else torch.float32, device=ref.device)
-
-
-def pixel_grid(height: int, width: int, device=None, dtype: torch.dtype = torch.float32) -> Tensor:
-    """(H, W, 2) pixel coordinates ``(u, v)``: ``grid[v, u] = (u, v)``."""
-    v, u = torch.meshgrid(
-        torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij"
-    )
-    return torch.stack([u, v], dim=-1)
 
 
 def render(points: Tensor, K, eps: float = 1e-8) -> Tensor:

@@ -66,7 +66,7 @@ def render_seen_rooms_test(raw: Path, rooms: int = DEMO_ROOMS) -> None:
     (test_sequence,) = P["test_sequences"]
     generate(raw, fmt=P["format"], scenes=rooms, frames=P["frames_per_sequence"], seed=P["seed"],
              height=P["height"], width=P["width"], sequences=1, first_sequence=test_sequence, noise=P["noise"],
-             progress=False)
+             trajectories=P["trajectories"], progress=False)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

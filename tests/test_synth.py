@@ -177,6 +177,29 @@ def test_trajectory_is_handheld_and_overlapping():
     assert 0.3 < np.median(overlaps) < 0.98
 
 
+def test_focus_trajectories_revisit_one_region():
+    """The seen-rooms preset's sequences stay in the room's viewing region and look at its part of the room, so two
+    sequences of a room see the same surfaces; free walks of the same room do not stay together."""
+    scene = S.make_scene([20250101, 1, 0], "f")
+    focus = S.make_focus(scene, [20250101, 4, 0])
+    assert S.free_space(scene, focus.station, 0.6)[0] and 1.5 < np.linalg.norm(focus.target - focus.station) < 3.0
+    K = S.scene_intrinsics("7scenes", 30, 40)
+
+    def seen_target(P):  # fraction of frames whose image contains the focus target in front of the camera
+        p = np.einsum("nij,j->ni", np.linalg.inv(P)[:, :3, :3], focus.target) + np.linalg.inv(P)[:, :3, 3]
+        uv = (p @ K.T)[:, :2] / p[:, 2:3]
+        return np.mean((p[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 40) & (uv[:, 1] >= 0) & (uv[:, 1] < 30))
+
+    for q in range(3):
+        P, _ = S.make_trajectory(scene, 150, [20250101, 2, 0, q], focus=focus)
+        d = np.hypot(*(P[:, :2, 3] - focus.station[:2]).T)
+        assert d.max() < focus.radius + 0.05  # spline overshoot and hand shake stay within a few cm
+        assert S.free_space(scene, P[:, :3, 3], 0.2).all()
+        assert seen_target(P) > 0.8
+    walks = [S.make_trajectory(scene, 150, [20250101, 2, 0, q])[0] for q in range(3)]
+    assert np.mean([seen_target(P) for P in walks]) < 0.5
+
+
 def test_texture_families_and_scales():
     fams_seen = set()
     for s in range(3):
@@ -363,7 +386,9 @@ def test_seen_rooms_preset_holds_out_sequences_of_shared_rooms(tmp_path, monkeyp
     assert not sequences["val"] & sequences["test"]  # whole sequences are held out
     # the demo renders just a test sequence: byte-identical to the preset's own
     S.generate(tmp_path / "one", scenes=1, frames=small["frames_per_sequence"], seed=small["seed"], height=48,
-               width=64, sequences=1, first_sequence=5, progress=False)
+               width=64, sequences=1, first_sequence=5, trajectories="focus", progress=False)
+    assert desc["trajectories"] == "focus" and desc["preset_version"] == 2
+    assert {"station", "target"} <= set(desc["scene_list"][0]["focus"])
     for f in sorted((out / "synth_00" / "seq-05").iterdir()):
         assert (tmp_path / "one" / "synth_00" / "seq-05" / f.name).read_bytes() == f.read_bytes(), f.name
 

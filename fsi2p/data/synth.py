@@ -64,7 +64,7 @@ from fsi2p.data.io import write_depth, write_image
 from fsi2p.data.synth_render import (Frame, Hits, camera_rays, cast_image, cast_ray_reference,  # noqa: F401
                                      cast_rays, depth_sigma, render_frame, sensor_depth, surface_attributes)
 from fsi2p.data.synth_scene import Box, Material, Scene, make_scene  # noqa: F401
-from fsi2p.data.synth_trajectory import free_space, look_at, make_trajectory  # noqa: F401
+from fsi2p.data.synth_trajectory import Focus, free_space, look_at, make_focus, make_trajectory  # noqa: F401
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import intrinsics, scale_intrinsics
 from fsi2p.geometry.se3 import matrix_to_quaternion
@@ -110,12 +110,17 @@ SEEN_ROOMS = {
     "height": 240,
     "width": 320,
     "noise": True,
+    # version 2: every sequence of a room stays in one viewing region and looks at one part of the room (see
+    # fsi2p.data.synth_trajectory); version 1's free walks saw different walls in training and test sequences
+    "preset_version": 2,
+    "trajectories": "focus",
     # sequence numbers (1-based), the same in every room
     "train_sequences": [1, 2, 3],
     "val_sequences": [4],
     "test_sequences": [5],
 }
 PRESETS = ("benchmark", "seen-rooms")
+TRAJECTORIES = ("walk", "focus")
 
 
 def preset_spec(name: str) -> dict[str, Any]:
@@ -290,7 +295,8 @@ def _description(fmt: str, seed: int, scenes: int, frames: int, n_sequences: int
 def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, frames: int = 100, seed: int = 0,
              height: int = 480, width: int = 640, sequences: int = 2, noise: bool = True, progress: bool = True,
              workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None,
-             sequence_splits: dict[str, list[int]] | None = None, first_sequence: int = 1) -> dict:
+             sequence_splits: dict[str, list[int]] | None = None, first_sequence: int = 1,
+             trajectories: str = "walk") -> dict:
     """Render ``scenes`` rooms into ``out`` in the ``fmt`` layout; returns the description written to synth.json.
 
     ``frames`` is per scene: in 7scenes it is split over ``sequences`` sequences (seq-01 …); in rgbdv2 each scene is
@@ -301,10 +307,14 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
     scene lists those sequences in its split files: held-out sequences of seen rooms (the 7-Scenes protocol).
     ``first_sequence`` numbers (and seeds) the rendered sequences from there on: ``sequences=1, first_sequence=5``
     renders just sequence 5 of each room, exactly as a 5-sequence run of the same seed and frame count does.
+    ``trajectories``: "walk" (free walks through the whole room) or "focus" (all sequences of a room in one viewing
+    region, looking at one part of it; :func:`~fsi2p.data.synth_trajectory.make_focus`).
     Output appears atomically: everything is written to a hidden folder beside ``out`` and renamed at the end.
     """
     _check_generate_arguments(fmt, scenes, frames, seed, height, width, sequences, workers, first_sequence, splits,
                               sequence_splits)
+    if trajectories not in TRAJECTORIES:
+        raise FsI2PError(f"--trajectories must be one of {', '.join(TRAJECTORIES)}, got {trajectories!r}")
     out = Path(out)
     _check_out(out)
     K = scene_intrinsics(fmt, height, width)
@@ -322,9 +332,10 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
             name = writer.scene_name(si)
             scene = make_scene([seed, 1, si], name)
             scene_objs.append(scene)
+            focus = make_focus(scene, [seed, 4, si]) if trajectories == "focus" else None
             seq_desc = []
             for qi, nf in enumerate(seq_frames, start=first_sequence - 1):
-                poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi])
+                poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi], focus=focus)
                 label, seq_jobs = writer.sequence(name, si, qi, poses, exposure)
                 jobs.extend(seq_jobs)
                 seq_desc.append({"sequence": label, "frames": nf})
@@ -341,9 +352,17 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
                 which = "all" if split_of is None else split_of.get(si, "all")
             desc_scenes.append({"name": name, "room_size_m": [round(float(x), 4) for x in scene.size],
                                 "boxes": len(scene.boxes), "split": which, "sequences": seq_desc})
+            if focus is not None:
+                desc_scenes[-1]["focus"] = {"station": [round(float(x), 4) for x in focus.station],
+                                            "target": [round(float(x), 4) for x in focus.target],
+                                            "radius_m": focus.radius, "spread_m": focus.spread}
         writer.finish()
         desc = _description(fmt, seed, scenes, frames, len(seq_frames), height, width, noise, K, preset, desc_scenes,
                             split_of)
+        if trajectories != "walk":  # the walk benchmark's synth.json stays byte-identical to version 3's
+            desc["trajectories"] = trajectories
+        if preset is not None and "preset_version" in preset_spec(preset):
+            desc["preset_version"] = preset_spec(preset)["preset_version"]
 
         state = {"scenes": scene_objs, "K": K, "height": height, "width": width, "noise": noise, "seed": int(seed)}
         _render_all(jobs, state, workers, progress)
@@ -396,7 +415,8 @@ def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: i
                                           "test": p["test_sequences"]}}
     return generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * p["sequences"],
                     seed=p["seed"], height=p["height"], width=p["width"], sequences=p["sequences"],
-                    noise=p["noise"], progress=progress, workers=workers, preset=p["name"], **split_args)
+                    noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
+                    trajectories=p.get("trajectories", "walk"), **split_args)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -414,6 +434,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=None, help="image height (default 480)")
     parser.add_argument("--width", type=int, default=None, help="image width (default 640)")
     parser.add_argument("--no-noise", action="store_true", help="ideal sensor: exact depth, no colour noise")
+    parser.add_argument("--trajectories", default=None, choices=TRAJECTORIES,
+                        help="walk (default: free walks through each room) or focus (every sequence of a room in one "
+                             "viewing region, looking at one part of it)")
     parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
     parser.add_argument("--preset", default=None,
                         help="a fixed synthetic benchmark (fixes all else): 'benchmark' (unseen test rooms) or "
@@ -421,7 +444,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    fixed = ("format", "scenes", "frames", "sequences", "seed", "height", "width")
+    fixed = ("format", "scenes", "frames", "sequences", "seed", "height", "width", "trajectories")
     if args.preset is not None:
         preset_spec(args.preset)
         given = [f"--{k}" for k in fixed if getattr(args, k) is not None] + (["--no-noise"] if args.no_noise else [])
@@ -435,7 +458,8 @@ def run(args: argparse.Namespace) -> int:
 
         desc = generate(args.out, fmt=val("format", "7scenes"), scenes=val("scenes", 2), frames=val("frames", 100),
                         seed=val("seed", 0), height=val("height", 480), width=val("width", 640),
-                        sequences=val("sequences", 2), noise=not args.no_noise, workers=args.workers)
+                        sequences=val("sequences", 2), noise=not args.no_noise, workers=args.workers,
+                        trajectories=val("trajectories", "walk"))
     n = desc["scenes"] * desc["frames_per_scene"]
     print(f"wrote {desc['scenes']} scenes, {n} frames at {desc['width']}x{desc['height']} ({desc['format']}) to "
           f"{args.out} in {desc['seconds']:.1f} s")

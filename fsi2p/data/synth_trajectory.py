@@ -1,10 +1,16 @@
 """Hand-held camera trajectories through a synthetic room: Catmull-Rom splines through random free-space waypoints,
 looking at surfaces 0.8-3.2 m away. Poses are camera-to-world (as in 7-Scenes and RGB-D V2).
+
+Two kinds: a free walk through the whole room (``focus=None``; the unseen-rooms benchmark), or a walk that stays
+inside one viewing region and looks at one part of the room (:class:`Focus`; the seen-rooms benchmark): every
+sequence of a room then revisits the same surfaces from other positions, as the sequences of a 7-Scenes scene (or
+of TUM fr1/xyz) do, so a held-out sequence shows surfaces its training sequences saw.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -19,8 +25,47 @@ STEP_M = (0.2, 0.5)
 TURN_SD, MAX_TURN = 0.25, 0.45  # yaw change, radians
 PITCH_SD, PITCH_RANGE = 0.12, (-0.6, 0.15)
 
+# viewing regions: the camera stays within FOCUS_RADIUS_M (horizontally) of the station and aims at the focus point
+# jittered by FOCUS_SPREAD_M; the focus is a surface 1.5-3 m from the station
+FOCUS_RADIUS_M, FOCUS_SPREAD_M, FOCUS_DISTANCE_M = 0.7, 0.45, (1.5, 3.0)
+
 # ----------------------------------------------------------------------------------------------------------------
 # trajectories
+
+
+@dataclass(frozen=True)
+class Focus:
+    """A viewing region shared by the sequences of one room: cameras within ``radius`` metres (horizontally) of
+    ``station`` (3,), looking at ``target`` (3,) jittered by ``spread`` metres."""
+
+    station: np.ndarray
+    target: np.ndarray
+    radius: float = FOCUS_RADIUS_M
+    spread: float = FOCUS_SPREAD_M
+
+    def holds(self, point: np.ndarray) -> bool:
+        return bool(np.hypot(*(point[:2] - self.station[:2])) <= self.radius)
+
+
+def make_focus(scene: Scene, seed: int | Sequence[int]) -> Focus:
+    """The room's viewing region: a free station (0.6 m from obstacles, 1.1-1.7 m high) and a surface 1.5-3 m
+    away from it, furniture preferred."""
+    rng = np.random.default_rng(seed)
+    for _ in range(400):
+        station = np.array([rng.uniform(0, scene.size[0]), rng.uniform(0, scene.size[1]), rng.uniform(1.1, 1.7)])
+        if not free_space(scene, station, 0.6)[0]:
+            continue
+        yaw, pitch = rng.uniform(-np.pi, np.pi, 64), rng.uniform(-0.5, 0.0, 64)
+        dirs = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], 1)
+        hits = cast_rays(scene, station, dirs)
+        ok = (hits.t > FOCUS_DISTANCE_M[0]) & (hits.t < FOCUS_DISTANCE_M[1])
+        if not ok.any():
+            continue
+        pool = np.flatnonzero(ok)
+        objs = pool[hits.obj[pool] > 0]
+        k = int(objs[0]) if objs.size else int(pool[0])
+        return Focus(station, station + hits.t[k] * dirs[k])
+    raise FsI2PError(f"{scene.name}: could not place a viewing region in the generated room")
 
 
 def free_space(scene: Scene, points: np.ndarray, margin: float) -> np.ndarray:
@@ -61,6 +106,16 @@ def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.n
     return T
 
 
+def _focus_target(scene: Scene, origin: np.ndarray, focus: Focus, rng: np.random.Generator) -> np.ndarray | None:
+    """The surface hit 0.5–5 m away by a ray from ``origin`` towards the focus target jittered by its spread."""
+    aims = focus.target + rng.normal(0.0, focus.spread, (16, 3))
+    dirs = aims - origin
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    hits = cast_rays(scene, origin, dirs)
+    ok = np.flatnonzero((hits.t > 0.5) & (hits.t < 5.0))
+    return None if ok.size == 0 else origin + hits.t[ok[0]] * dirs[ok[0]]
+
+
 def _pick_target(scene: Scene, origin: np.ndarray, prev: tuple[float, float] | None,
                  rng: np.random.Generator) -> np.ndarray | None:
     """A surface point 0.8–3.2 m away seen from ``origin``, its direction near the previous (yaw, pitch)."""
@@ -86,10 +141,11 @@ def _pick_target(scene: Scene, origin: np.ndarray, prev: tuple[float, float] | N
     return origin + hits.t[k] * dirs[k]
 
 
-def _waypoint_walk(scene: Scene, start: np.ndarray, n: int, margin: float,
-                   rng: np.random.Generator) -> list[np.ndarray] | None:
+def _waypoint_walk(scene: Scene, start: np.ndarray, n: int, margin: float, rng: np.random.Generator,
+                   focus: Focus | None = None) -> list[np.ndarray] | None:
     """n waypoints from ``start``: steps of STEP_M metres, heading changing by N(0, 0.8 rad), each step's segment
-    ``0.8·margin`` clear of obstacles. When blocked, turn anywhere; when still blocked, step back (up to 4n times)."""
+    ``0.8·margin`` clear of obstacles (and inside the focus region, if any). When blocked, turn anywhere; when still
+    blocked, step back (up to 4n times)."""
     positions = [start]
     heading = rng.uniform(-np.pi, np.pi)
     backtracks = 0
@@ -101,7 +157,7 @@ def _waypoint_walk(scene: Scene, start: np.ndarray, n: int, margin: float,
             cand = positions[-1] + np.array([step * math.cos(h), step * math.sin(h), rng.normal(0.0, 0.08)])
             cand[2] = np.clip(cand[2], 0.9, 1.9)
             line = positions[-1] + np.linspace(0, 1, 6)[:, None] * (cand - positions[-1])
-            if free_space(scene, line, margin * 0.8).all():
+            if free_space(scene, line, margin * 0.8).all() and (focus is None or focus.holds(cand)):
                 nxt, heading = cand, h
                 break
         if nxt is not None:
@@ -114,14 +170,15 @@ def _waypoint_walk(scene: Scene, start: np.ndarray, n: int, margin: float,
     return positions
 
 
-def make_trajectory(scene: Scene, n_frames: int, seed: int | Sequence[int],
-                    frames_per_waypoint: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def make_trajectory(scene: Scene, n_frames: int, seed: int | Sequence[int], frames_per_waypoint: int = 20,
+                    focus: Focus | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Smooth hand-held camera path: (n_frames, 4, 4) camera-to-world poses and (n_frames,) exposure factors.
 
     Waypoints STEP_M (0.2–0.5 m) apart in free space at 0.9–1.9 m height, each looking at a surface 0.8–3.2 m away
     (preferably 1.3–3 m) and turning by N(0, TURN_SD) in yaw (at most MAX_TURN) and N(0, PITCH_SD) in pitch from the
     previous one; positions, targets and roll are Catmull-Rom interpolated over ``frames_per_waypoint`` frames
-    (≈1.5–2 cm and ≈0.5–0.9° per frame on average), plus a few-millimetre hand shake.
+    (≈1.5–2 cm and ≈0.5–0.9° per frame on average), plus a few-millimetre hand shake. With ``focus`` the waypoints
+    stay inside its region and each looks at a surface near its target (see :func:`make_focus`).
     """
     rng = np.random.default_rng(seed)
     n_seg = max(1, math.ceil((n_frames - 1) / frames_per_waypoint))
@@ -131,18 +188,21 @@ def make_trajectory(scene: Scene, n_frames: int, seed: int | Sequence[int],
         pos = None
         for _ in range(200):
             cand = np.array([rng.uniform(0, scene.size[0]), rng.uniform(0, scene.size[1]), rng.uniform(0.9, 1.9)])
+            if focus is not None:  # start inside the region
+                r, a = focus.radius * math.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+                cand[:2] = focus.station[:2] + r * np.array([math.cos(a), math.sin(a)])
             if free_space(scene, cand, margin)[0]:
                 pos = cand
                 break
         if pos is None:
             continue
-        positions = _waypoint_walk(scene, pos, n_way, margin, rng)
+        positions = _waypoint_walk(scene, pos, n_way, margin, rng, focus)
         if positions is None:
             continue
         targets, rolls = [], []
         prev = None
         for p in positions:
-            tgt = _pick_target(scene, p, prev, rng)
+            tgt = _pick_target(scene, p, prev, rng) if focus is None else _focus_target(scene, p, focus, rng)
             if tgt is None:
                 break
             v = tgt - p

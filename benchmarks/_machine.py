@@ -15,3 +15,16 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def write_report(out: str | Path, stem: str, data: dict, lines: list[str]) -> None:
+    """``out/stem.json`` (``data``) and ``out/stem.md`` (``lines``), each written whole; the Markdown is printed."""
+    import json
+
+    from fsi2p.atomic import write_text
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / f"{stem}.json", json.dumps(data, indent=2) + "\n")
+    write_text(out / f"{stem}.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))

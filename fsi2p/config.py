@@ -60,6 +60,9 @@ class DataConfig:
     pixel_reference_width: float | None = 640.0
     gt_radius_3d: float = 0.0375  # metres
     num_workers: int = 8
+    # niceness added to the loader workers: on a machine with as many cores as compute threads they then run in
+    # the compute threads' idle gaps instead of preempting them (0 = as the main process)
+    worker_nice: int = 0
 
 
 @dataclass
@@ -230,6 +233,13 @@ class TrainConfig:
     keep_epoch_checkpoints: bool = True  # also keep checkpoints/epoch-N/
     device: str = "auto"  # "auto" = cuda (LOCAL_RANK under torchrun) when available, else cpu
     find_unused_parameters: bool = False  # DDP; needed when some branches get no gradient
+    # the model's parameter-free per-batch work (patches, point partition, coarse ground truth) runs in the
+    # data-loader workers after collate instead of on the compute threads; the same numbers either way
+    precompute_geometry: bool = True
+    # speed switches that keep the computation (docs/performance.md has the measurements behind the defaults):
+    compile: bool = False  # torch.compile the fusion transformer (no faster on CPU: off)
+    channels_last: bool = False  # image backbone in channels-last memory layout
+    amp: Literal["off", "bf16"] = "off"  # bf16 autocast of the forward (CUDA or CPU); losses stay fp32
 
 
 @dataclass
@@ -652,6 +662,8 @@ def validate_config(cfg: Config) -> None:
     positive("data.test_max_points", d.test_max_points, allow_none=True)
     if d.num_workers < 0:
         raise FsI2PError(f"data.num_workers must be >= 0, got {d.num_workers}")
+    if not 0 <= d.worker_nice <= 19:
+        raise FsI2PError(f"data.worker_nice must be in 0..19, got {d.worker_nice}")
     if d.image_size is not None and min(d.image_size) <= 0:
         raise FsI2PError(f"data.image_size must be positive (H, W), got {list(d.image_size)}")
     if d.neighbor_limits is not None:

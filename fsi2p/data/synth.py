@@ -98,7 +98,7 @@ BENCHMARK = {
 
 # The seen-rooms benchmark (the 7-Scenes protocol, as the paper evaluates on 7-Scenes): every room has training,
 # validation and test sequences, so test views are new views of rooms seen in training. Rooms 0-3 are the unseen-rooms
-# benchmark's training rooms synth_00-03 (same seed); their sequences 1-2 are that benchmark's, 3-5 are new.
+# benchmark's training rooms synth_00-03 (same seed). Version 2: all sequences of a room in one viewing region.
 SEEN_ROOMS = {
     "name": "seen-rooms",
     "synth_version": SYNTH_VERSION,

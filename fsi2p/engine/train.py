@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import os
 import random
@@ -96,11 +97,14 @@ def seeded(seed: int, device: torch.device) -> Iterator[None]:
         yield
 
 
-def worker_init_fn(worker_id: int) -> None:
-    """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does)."""
+def worker_init_fn(worker_id: int, nice: int = 0) -> None:
+    """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does); ``nice`` is
+    added to the worker's niceness (``data.worker_nice``)."""
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
+    if nice > 0 and hasattr(os, "nice"):
+        os.nice(nice)
 
 
 class SeededDataset(Dataset):
@@ -245,6 +249,33 @@ class TrainResult:
     last_val: dict[str, float] = field(default_factory=dict)
 
 
+def autocast(amp: str, device: torch.device) -> contextlib.AbstractContextManager:
+    """``train.amp``: "bf16" = bf16 autocast of the forward on ``device`` (CUDA or CPU); "off" = none."""
+    if amp == "off":
+        return contextlib.nullcontext()
+    if amp != "bf16":
+        raise FsI2PError(f"train.amp must be 'off' or 'bf16', got {amp!r}")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def _fp32(outputs: Any) -> Any:
+    """Floating tensors of a forward's output dict in fp32 (the losses run outside autocast); others as they are."""
+    if not isinstance(outputs, dict):
+        return outputs
+    return {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() and v.dtype != torch.float32 else v)
+            for k, v in outputs.items()}
+
+
+class _Then:
+    """``second(first(items))``: a picklable collate_fn for the loader workers."""
+
+    def __init__(self, first: Callable[[list], Any], second: Callable[[Any], Any]) -> None:
+        self.first, self.second = first, second
+
+    def __call__(self, items: list) -> Any:
+        return self.second(self.first(items))
+
+
 def _to_device(batch: Any, device: torch.device) -> Any:
     return batch.to(device) if hasattr(batch, "to") else batch
 
@@ -369,11 +400,15 @@ class Trainer:
 
     def _loader(self, dataset: SeededDataset, sampler: torch.utils.data.Sampler, collate: Callable,
                 seed: int) -> DataLoader:
+        precompute = getattr(self.core, "precompute", None)
+        if self.cfg.train.precompute_geometry and callable(precompute):
+            collate = _Then(collate, precompute)
         g = torch.Generator()
         g.manual_seed(seed)
         workers = self.cfg.data.num_workers
         return DataLoader(dataset, batch_size=1, sampler=sampler, collate_fn=collate, num_workers=workers,
-                          worker_init_fn=worker_init_fn, generator=g, persistent_workers=False,
+                          worker_init_fn=functools.partial(worker_init_fn, nice=self.cfg.data.worker_nice),
+                          generator=g, persistent_workers=False,
                           prefetch_factor=2 if workers > 0 else None)
 
     # ---- checkpoints
@@ -417,7 +452,9 @@ class Trainer:
         with torch.no_grad(), seeded(derive_seed(self.cfg.train.seed, 2), self.device):
             for batch in loader:
                 batch = _to_device(batch, self.device)
-                losses = core.compute_loss(batch, core(batch))
+                with autocast(self.cfg.train.amp, self.device):
+                    outputs = core(batch)
+                losses = core.compute_loss(batch, _fp32(outputs))
                 for k, v in losses.items():
                     x = _scalar(v, k)
                     if math.isfinite(x):
@@ -455,6 +492,8 @@ class Trainer:
         model = self.model_builder(self.cfg.model).to(self.device)
         if not hasattr(model, "compute_loss"):
             raise FsI2PError(f"{type(model).__name__} has no compute_loss(batch, outputs)")
+        if hasattr(model, "set_speed_options") and (tc.channels_last or tc.compile):
+            model.set_speed_options(channels_last=tc.channels_last, compile=tc.compile)
         self.core = model
         if last is None and tc.init_checkpoint:
             self._initialise(model, tc.init_checkpoint)
@@ -573,8 +612,9 @@ class Trainer:
         """Forward, losses and backward of one micro-batch (gradients averaged over its accumulation group)."""
         batch = _to_device(batch, self.device)
         with no_sync(self.ddp, skip=not sync):
-            outputs = self.ddp(batch)
-            losses = self.core.compute_loss(batch, outputs)
+            with autocast(self.cfg.train.amp, self.device):
+                outputs = self.ddp(batch)
+            losses = self.core.compute_loss(batch, _fp32(outputs))
             if "loss" not in losses:
                 raise FsI2PError("compute_loss must return a dict with a 'loss' entry")
             loss = losses["loss"]

@@ -1,4 +1,4 @@
-"""Registration metrics and their aggregation, following 2D3D-MATR's eval.py (spec section 5.2).
+"""Registration metrics and their aggregation, following 2D3D-MATR's eval.py.
 
 Per pair: IR (fraction of matches within 0.05 m under the GT transform), FMR = [IR >= 0.1], RMSE of the cloud under
 GT vs estimate, RR = [RMSE < 0.1 m] (0 with fewer than 4 matches), RRE (degrees) and RTE (metres).

@@ -1,4 +1,4 @@
-"""The 2D3D-MATR image backbone: a ResNet-style encoder with an FPN decoder (spec §3.2).
+"""The 2D3D-MATR image backbone: a ResNet-style encoder with an FPN decoder.
 
 Widths derive from ``base_channels`` (b): encoder b, b, 2b, 4b at 1/2, 1/2, 1/4, 1/8; the decoder mirrors them.
 Paper size is ``ImageBackbone(1, 128, 128)``; a reduced variant only changes ``base_channels`` / ``out_channels``.

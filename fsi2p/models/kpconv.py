@@ -1,9 +1,9 @@
-"""Rigid KPConv and the point-side blocks of the 2D3D-MATR point backbone (spec §3.3).
+"""Rigid KPConv and the point-side blocks of the 2D3D-MATR point backbone.
 
 KPConv is Thomas et al., "KPConv: Flexible and Deformable Convolution for Point Clouds" (ICCV 2019); the block
 layout (KPConvBlock / KPResidualBlock / UnaryBlockPackMode, GroupNorm, LeakyReLU 0.2) and the "positive neighbour"
-normalisation follow the vision3d / GeoTransformer code that 2D3D-MATR uses (credited in the spec). Written here from
-the spec; no code copied.
+normalisation follow the vision3d / GeoTransformer code that 2D3D-MATR uses. Written here from
+those papers and a reading of the baseline; no code copied.
 
 Neighbour tables are "pack mode" (batch of one, one flat cloud): an (M, H) int64 table of indices into the support
 set, padded with the shadow index ``N_s`` (= number of support points). Every gather appends one padding row to the
@@ -26,7 +26,7 @@ from torch import Tensor
 from fsi2p.models.layers import GroupNormPackMode, gather_padded, leaky_relu, pad_rows
 
 # Unit-scale kernel points of KPConv's ``k_015_center_3D.ply`` (centre + 14 points at radius ~0.661), copied as
-# numbers from the spec so that no .ply reader is needed.
+# numbers so that no .ply reader is needed.
 KERNEL_POINTS_15 = (
     (0.0, 0.0, 0.0),
     (-0.498206, 0.418268, 0.117367),
@@ -121,7 +121,7 @@ def kpconv_reference(q_points: Tensor, s_points: Tensor, s_feats: Tensor, neighb
 
 
 class KPConv(nn.Module):
-    """Rigid KPConv layer (spec §3.3). forward: (M, 3), (N, 3), (N, Cin), (M, H) -> (M, Cout).
+    """Rigid KPConv layer (as in 2D3D-MATR). forward: (M, 3), (N, 3), (N, Cin), (M, H) -> (M, Cout).
 
     ``weights`` (K, Cin, Cout) is initialised with ``kaiming_uniform_(a=sqrt(5))`` on that 3-D tensor (so torch's
     fan-in is Cin * Cout, as in the baseline); ``kernel_points`` (K, 3) is a buffer, so checkpoints carry it.
@@ -219,7 +219,7 @@ def local_maxpool_reference(s_feats: Tensor, neighbor_indices: Tensor) -> Tensor
 
 
 class KPResidualBlock(nn.Module):
-    """KPConv bottleneck (spec §3.3): unary1 (Linear cin->cout/4 + GN + LReLU) -> KPConvBlock(cout/4) -> unary2
+    """KPConv bottleneck (as in 2D3D-MATR): unary1 (Linear cin->cout/4 + GN + LReLU) -> KPConvBlock(cout/4) -> unary2
     (Linear cout/4->cout + GN). Shortcut: local max-pool over ``neighbor_indices`` if ``strided``, then Linear+GN if
     cin != cout. Output LReLU(residual + shortcut).
 

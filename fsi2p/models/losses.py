@@ -1,4 +1,4 @@
-"""Losses of 2D3D-MATR (spec §4): weighted circle loss, the coarse (patch) loss and the fine (pixel-point) loss.
+"""Losses of 2D3D-MATR: weighted circle loss, the coarse (patch) loss and the fine (pixel-point) loss.
 
 Rows are image anchors, columns point anchors. Device follows the inputs.
 """
@@ -28,7 +28,7 @@ def circle_loss(
     neg_optimal: float,
     log_scale: float,
 ) -> Tensor:
-    """Weighted circle loss on a distance matrix, exactly vision3d's / GeoTransformer's (spec §4).
+    """Weighted circle loss on a distance matrix, exactly vision3d's / GeoTransformer's.
 
     ``w+ = detach(relu(D - pos_optimal) [P] s)``, ``w- = detach(relu(neg_optimal - D) [Q])``;
     ``Lp = logsumexp(log_scale (D - pos_margin) w+)`` and ``Ln = logsumexp(log_scale (neg_margin - D) w-)`` over ALL
@@ -79,7 +79,7 @@ def coarse_loss(
     ratio_pcd: Tensor,
     **options: Any,
 ) -> Tensor:
-    """Coarse (patch) circle loss over all image patches of all levels x all point patches (spec §4).
+    """Coarse (patch) circle loss over all image patches of all levels x all point patches (as in 2D3D-MATR).
 
     ``D = sqrt(max(2 - 2 x.y, 0) + 1e-8)``. With ``min_ov`` / ``max_ov`` the matrices of min / max of the bilateral
     overlaps (zero off the GT pairs):
@@ -172,7 +172,7 @@ def fine_loss(
     neg_optimal: float = 1.4,
     log_scale: float = 24.0,
 ) -> tuple[Tensor, Tensor]:
-    """Fine circle loss on sampled GT pixel-point correspondences (spec §4), and the feature-match recall.
+    """Fine circle loss on sampled GT pixel-point correspondences (as in 2D3D-MATR), and the feature-match recall.
 
     1. If there are more than ``max_samples`` GT correspondences, keep ``randperm(C, generator)[:max_samples]``
        (without replacement; the generator's device is used for the draw).

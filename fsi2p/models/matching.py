@@ -1,4 +1,4 @@
-"""Coarse (patch) and fine (pixel-point) matching of 2D3D-MATR (spec §3.7, §3.8).
+"""Coarse (patch) and fine (pixel-point) matching of 2D3D-MATR.
 
 Pure torch, device follows the inputs. Index conventions: image pixels are flat indices ``v * W + u``; point patches
 are padded with index N (the number of points) and carry masks.
@@ -278,7 +278,7 @@ def fine_matching(
     threshold: float = 0.75,
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Pixel-point matches inside matched patch pairs, for one image level (spec §3.8).
+    """Pixel-point matches inside matched patch pairs, for one image level (as in 2D3D-MATR).
 
     For each of the P patch pairs: ``sim = 0.5 (f_img . f_pcd + 1)`` between the patch's pixels and the point
     patch's entries (padding has feature 0, so sim 0.5); batch mutual top-k (largest) with ``sim > threshold``;

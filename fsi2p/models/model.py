@@ -48,6 +48,37 @@ class ImagePatches:
     node_masks: Tensor
     offsets: list[int]
 
+    def to(self, device: Any) -> "ImagePatches":
+        return ImagePatches([x.to(device) for x in self.pixel_indices], self.node_masks.to(device), self.offsets)
+
+
+@dataclass
+class BatchGeometry:
+    """The parameter-free, per-batch quantities of the network: a function of the batch's geometry alone.
+
+    Computed by :meth:`I2PModel.geometry` inside the forward, or once per batch ahead of it by
+    :class:`GeometryPrecompute` (the trainer runs that in its data-loader worker, off the compute threads); the
+    forward then uses ``batch.geometry`` as is. Same numbers either way.
+
+    img_points (H*W, 3) camera frame (zeros without depth); img_masks (H*W,) bool; patches (ImagePatches);
+    pcd_node_knn_indices (N3, K) padded with N0, pcd_node_knn_masks (N3, K), pcd_node_masks (N3,) the point patches;
+    gt_patches: the coarse ground truth of :meth:`I2PModel.ground_truth_patches` (needs depth and transform) or None.
+    """
+
+    img_points: Tensor
+    img_masks: Tensor
+    patches: ImagePatches
+    pcd_node_knn_indices: Tensor
+    pcd_node_knn_masks: Tensor
+    pcd_node_masks: Tensor
+    gt_patches: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
+
+    def to(self, device: Any) -> "BatchGeometry":
+        gt = None if self.gt_patches is None else tuple(x.to(device) for x in self.gt_patches)
+        return BatchGeometry(self.img_points.to(device), self.img_masks.to(device), self.patches.to(device),
+                             self.pcd_node_knn_indices.to(device), self.pcd_node_knn_masks.to(device),
+                             self.pcd_node_masks.to(device), gt)  # type: ignore[arg-type]
+
 
 class I2PModel(nn.Module):
     """Image-to-point-cloud matcher. ``forward(batch) -> dict``; ``compute_loss(batch, outputs) -> dict``."""
@@ -70,6 +101,7 @@ class I2PModel(nn.Module):
         self.level_sizes = FeaturePyramid.level_sizes(tuple(p.coarse_size), p.num_levels)
         self.interaction = build_interaction(cfg, self.level_sizes)
         self.coarse_loss = CoarseLoss(cfg.loss.coarse, cfg.loss.reference_overlap_bug)
+        self.precompute = GeometryPrecompute(cfg, depth_limit)
         self.fine_loss = FineLoss(cfg.loss.fine)
         self.dino = None  # built last, so every other module's initialisation is the ResNet-only model's
         if b.image_encoder == "dinov2":
@@ -77,32 +109,42 @@ class I2PModel(nn.Module):
 
             self.dino = build_dinov2_encoder(b, image_coarse)
 
+    def set_speed_options(self, channels_last: bool = False, compile: bool = False) -> None:
+        """Runtime-only switches; weights, state-dict keys and results stay the same (up to float rounding).
+
+        channels_last: the image backbone (and its input) in channels-last layout (oneDNN / cuDNN prefer it).
+        compile: ``torch.compile`` the fusion transformer (dynamic token count) in place (``nn.Module.compile``), so
+        checkpoints keep their keys. Not the image backbone: with torch 2.13's CPU inductor its compiled backward
+        returned wrong gradients for the FPN decoder (same loss; docs/performance.md), and it ran slower anyway.
+        """
+        self.channels_last = channels_last
+        if channels_last:
+            self.image_backbone.to(memory_format=torch.channels_last)
+        if compile:
+            self.fusion.compile(dynamic=True)
+
     # ------------------------------------------------------------------------------------------------ encoding
-    def _image_patches(self, height: int, width: int, img_masks: Tensor, device: torch.device) -> ImagePatches:
-        """Patchify every level; a patch is usable when any of its pixels has depth (all usable without depth)."""
-        indices, masks, offsets = [], [], [0]
-        for gh, gw in self.level_sizes:
-            idx = patchify(height, width, gh, gw, self.cfg.patches.stride, device=device)  # (gh*gw, P)
-            indices.append(idx)
-            masks.append(img_masks[idx].any(dim=1))
-            offsets.append(offsets[-1] + idx.shape[0])
-        return ImagePatches(indices, torch.cat(masks), offsets)
+    def geometry(self, batch: Any, ground_truth: bool = False) -> BatchGeometry:
+        """``batch.geometry`` when it was precomputed, else :class:`GeometryPrecompute`'s (see there)."""
+        pre = getattr(batch, "geometry", None)
+        return pre if pre is not None else self.precompute.geometry(batch, ground_truth)
 
     def forward(self, batch: Any) -> dict[str, Any]:
         """batch: :class:`fsi2p.records.Batch` (batch size 1). Returns features, patches and, in eval mode, matches.
 
         Keys: img_feats_c (M, d) and pcd_feats_c (N3, d) L2-normalised; similarity (M, N3) coarse score map;
         img_feats_f (H*W, Cf), pcd_feats_f (N0, Cf) L2-normalised; img_points (H*W, 3) camera frame (zeros without
-        depth), img_masks (H*W,); patches (ImagePatches); pcd_node_* partition; level_depths (L,) int when an
+        depth), img_masks (H*W,); patches (ImagePatches); pcd_node_* partition (all of them from ``geometry``, the
+        :class:`BatchGeometry`: ``batch.geometry`` when precomputed); level_depths (L,) int when an
         interaction runs; in eval mode also corr_pixels (M', 2) float (u, v), corr_points (M', 3) cloud frame,
         corr_scores (M',), coarse_img_idx, coarse_pcd_idx.
         """
-        image, K = batch.image, batch.K
-        height, width = image.shape[-2:]
-        device = image.device
+        image = batch.image
+        width = image.shape[-1]
         points = batch.points
 
-        img_maps = self.image_backbone(image)
+        img_maps = self.image_backbone(image.contiguous(memory_format=torch.channels_last)
+                                       if getattr(self, "channels_last", False) else image)
         if self.dino is not None:  # DINOv2 patch tokens added to the 1/8 map (zero at initialisation)
             img_maps = list(img_maps)
             absolute = image if batch.image_mean is None else image + batch.image_mean.view(-1, 1, 1, 1)
@@ -119,24 +161,14 @@ class I2PModel(nn.Module):
             level_pcd = [pcd_tokens] * len(level_maps)
         img_c, pcd_c, similarity = self._score_map(level_maps, level_pcd)
 
-        if batch.depth is not None:
-            pts, msk = back_project(batch.depth[0], K, self.depth_limit)
-            img_points, img_masks = pts.reshape(-1, 3), msk.reshape(-1)
-        else:
-            img_points = torch.zeros(height * width, 3, device=device, dtype=image.dtype)
-            img_masks = torch.ones(height * width, dtype=torch.bool, device=device)
-        patches = self._image_patches(height, width, img_masks, device)
-        if not self.cfg.interaction.hts:
-            # without hierarchical top-k selection only the finest level's patches compete (Table 2, M2/M6)
-            patches.node_masks[patches.offsets[1]:] = False
-        knn_idx, knn_masks, node_masks = point_to_node_partition(points[0], points[-1], self.cfg.patches.point_limit,
-                                                                 self.cfg.patches.min_node_size)
+        geo = self.geometry(batch)
         out.update(
             img_feats_c=img_c, pcd_feats_c=pcd_c, similarity=similarity,
             img_feats_f=F.normalize(img_maps[0][0].flatten(1).t(), dim=1),
             pcd_feats_f=F.normalize(pcd_maps[0], dim=1),
-            img_points=img_points, img_masks=img_masks, patches=patches,
-            pcd_node_knn_indices=knn_idx, pcd_node_knn_masks=knn_masks, pcd_node_masks=node_masks,
+            img_points=geo.img_points, img_masks=geo.img_masks, patches=geo.patches,
+            pcd_node_knn_indices=geo.pcd_node_knn_indices, pcd_node_knn_masks=geo.pcd_node_knn_masks,
+            pcd_node_masks=geo.pcd_node_masks, geometry=geo,
         )
         if not self.training:
             out.update(self._match(out, width))
@@ -193,25 +225,10 @@ class I2PModel(nn.Module):
         Radii: ``loss.coarse.radius_3d`` metres and ``loss.coarse.radius_2d`` px at the reference width, scaled by
         ``batch.pixel_scale``.
         """
-        T = batch.transform
-        height, width = batch.image.shape[-2:]
-        img_pixels = pixel_grid(height, width, device=T.device).reshape(-1, 2)
-        patches: ImagePatches = out["patches"]
-        pcd_cam = apply_transform(batch.points[0], T)
-        pcd_pix = render(pcd_cam, batch.K)
-        knn_idx, knn_masks = out["pcd_node_knn_indices"], out["pcd_node_knn_masks"]
-        pcd_points = gather_padded(pcd_cam, knn_idx, 1e10)  # index N = padding, far away in 3D and 2D
-        pcd_pixels = gather_padded(pcd_pix, knn_idx, 1e10)
-        r3d, r2d = self.coarse_loss.ground_truth_radii(batch.pixel_scale)
-        results = []
-        for level, idx in enumerate(patches.pixel_indices):
-            pts, pix, msk, node_msk = gather_image_patches(out["img_points"], img_pixels, out["img_masks"], idx)
-            lo, hi = patches.offsets[level], patches.offsets[level + 1]
-            node_msk = node_msk & patches.node_masks[lo:hi]
-            i, j, ri, rp = node_correspondences(pts, pix, msk, pcd_points, pcd_pixels, knn_masks, node_msk,
-                                                out["pcd_node_masks"], r3d=r3d, r2d=r2d)
-            results.append((i + lo, j, ri, rp))
-        return tuple(torch.cat([r[k] for r in results]) for k in range(4))  # type: ignore[return-value]
+        geo: BatchGeometry = out["geometry"]
+        if geo.gt_patches is not None:
+            return geo.gt_patches
+        return self.precompute.ground_truth(batch, geo)
 
     def compute_loss(self, batch: Any, out: dict[str, Any]) -> dict[str, Tensor]:
         """Coarse + fine circle losses (reference 4); with DLAS also the REINFORCE term (FS-I2P)."""
@@ -244,6 +261,76 @@ def build_interaction(cfg: ModelConfig, level_sizes: list[tuple[int, int]]) -> n
 
     return HierarchicalInteraction(cfg, level_sizes)
 
+
+class GeometryPrecompute:
+    """The network's parameter-free part: ``batch -> batch`` with ``batch.geometry`` (:class:`BatchGeometry`) filled
+    in, the coarse ground truth included when the batch has depth and transform. The model calls
+    :meth:`geometry` inside its forward; the trainer runs the same object in its data-loader worker after collate,
+    so the compute threads never do this work. Picklable; holds only configs."""
+
+    def __init__(self, cfg: ModelConfig, depth_limit: float = 6.0) -> None:
+        self.cfg, self.depth_limit = cfg, depth_limit
+        self.level_sizes = FeaturePyramid.level_sizes(tuple(cfg.patches.coarse_size), cfg.patches.num_levels)
+        self.coarse_loss = CoarseLoss(cfg.loss.coarse, cfg.loss.reference_overlap_bug)  # its GT radii
+
+    def __call__(self, batch: Any) -> Any:
+        batch.geometry = self.geometry(batch, ground_truth=True)
+        return batch
+
+    @torch.no_grad()
+    def geometry(self, batch: Any, ground_truth: bool = False) -> BatchGeometry:
+        """Image points and patches, point patches and (with ``ground_truth``, depth and transform) the coarse GT."""
+        image, K, points = batch.image, batch.K, batch.points
+        height, width = image.shape[-2:]
+        device = image.device
+        if batch.depth is not None:
+            pts, msk = back_project(batch.depth[0], K, self.depth_limit)
+            img_points, img_masks = pts.reshape(-1, 3), msk.reshape(-1)
+        else:
+            img_points = torch.zeros(height * width, 3, device=device, dtype=image.dtype)
+            img_masks = torch.ones(height * width, dtype=torch.bool, device=device)
+        patches = self.image_patches(height, width, img_masks, device)
+        if not self.cfg.interaction.hts:
+            # without hierarchical top-k selection only the finest level's patches compete (Table 2, M2/M6)
+            patches.node_masks[patches.offsets[1]:] = False
+        knn_idx, knn_masks, node_masks = point_to_node_partition(
+            points[0], points[-1], self.cfg.patches.point_limit, self.cfg.patches.min_node_size)
+        geo = BatchGeometry(img_points, img_masks, patches, knn_idx, knn_masks, node_masks)
+        if ground_truth and batch.depth is not None and batch.transform is not None:
+            geo.gt_patches = self.ground_truth(batch, geo)
+        return geo
+
+    def image_patches(self, height: int, width: int, img_masks: Tensor, device: torch.device) -> ImagePatches:
+        """Patchify every level; a patch is usable when any of its pixels has depth (all usable without depth)."""
+        indices, masks, offsets = [], [], [0]
+        for gh, gw in self.level_sizes:
+            idx = patchify(height, width, gh, gw, self.cfg.patches.stride, device=device)  # (gh*gw, P)
+            indices.append(idx)
+            masks.append(img_masks[idx].any(dim=1))
+            offsets.append(offsets[-1] + idx.shape[0])
+        return ImagePatches(indices, torch.cat(masks), offsets)
+
+    @torch.no_grad()
+    def ground_truth(self, batch: Any, geo: BatchGeometry) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        T = batch.transform
+        height, width = batch.image.shape[-2:]
+        img_pixels = pixel_grid(height, width, device=T.device).reshape(-1, 2)
+        patches = geo.patches
+        pcd_cam = apply_transform(batch.points[0], T)
+        pcd_pix = render(pcd_cam, batch.K)
+        knn_idx, knn_masks = geo.pcd_node_knn_indices, geo.pcd_node_knn_masks
+        pcd_points = gather_padded(pcd_cam, knn_idx, 1e10)  # index N = padding, far away in 3D and 2D
+        pcd_pixels = gather_padded(pcd_pix, knn_idx, 1e10)
+        r3d, r2d = self.coarse_loss.ground_truth_radii(batch.pixel_scale)
+        results = []
+        for level, idx in enumerate(patches.pixel_indices):
+            pts, pix, msk, node_msk = gather_image_patches(geo.img_points, img_pixels, geo.img_masks, idx)
+            lo, hi = patches.offsets[level], patches.offsets[level + 1]
+            node_msk = node_msk & patches.node_masks[lo:hi]
+            i, j, ri, rp = node_correspondences(pts, pix, msk, pcd_points, pcd_pixels, knn_masks, node_msk,
+                                                geo.pcd_node_masks, r3d=r3d, r2d=r2d)
+            results.append((i + lo, j, ri, rp))
+        return tuple(torch.cat([r[k] for r in results]) for k in range(4))  # type: ignore[return-value]
 
 def build_model(cfg: ModelConfig, depth_limit: float = 6.0) -> I2PModel:
     """The network for a model config (the trainer's and evaluator's single entry point)."""

@@ -1,4 +1,4 @@
-"""Image/point patches and their ground-truth overlap, as in 2D3D-MATR (spec §3.1, §3.5, §3.6).
+"""Image/point patches and their ground-truth overlap, as in 2D3D-MATR.
 
 Conventions (docs/conventions.md): pixels are ``(u, v)`` = (column, row), flat pixel index ``v * W + u``, depth in
 metres, ``transform`` maps cloud -> camera. All functions are device-agnostic (everything follows the inputs) and
@@ -30,7 +30,7 @@ def _as_tensor_like(K, ref: Tensor) -> Tensor:
 
 
 def render(points: Tensor, K, eps: float = 1e-8) -> Tensor:
-    """Project camera-frame points to float pixels (spec §3.1 ``render(..., rounding=False)``).
+    """Project camera-frame points to float pixels (2D3D-MATR's ``render(..., rounding=False)``).
 
     Args:
         points: (N, 3) camera frame (apply ``transform`` first).
@@ -82,7 +82,7 @@ def point_to_node_partition(
     min_node_size: int = 5,
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Partition points among their nearest nodes (2D3D-MATR / GeoTransformer point patches, spec §3.5).
+    """Partition points among their nearest nodes (2D3D-MATR / GeoTransformer point patches).
 
     Each point goes to its nearest node (ties: lowest node index). Each node keeps up to
     ``K = min(largest node size, point_limit)`` of its own points, nearest first (ties: lowest point index).
@@ -151,7 +151,7 @@ def point_to_node_partition_ref(
 
 
 def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2, device=None) -> Tensor:
-    """Flat pixel indices of a grid of image patches (spec §3.5).
+    """Flat pixel indices of a grid of image patches (as in 2D3D-MATR).
 
     The image is cut into ``grid_h x grid_w`` patches of ``(height/grid_h) x (width/grid_w)`` pixels; each patch keeps
     every ``stride``-th pixel in both directions starting at its top-left pixel, in row-major order. Patches are in
@@ -258,7 +258,7 @@ def node_correspondences(
     r2d: float = 8.0,
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Ground-truth patch correspondences by bilateral overlap, for one image level (spec §3.6).
+    """Ground-truth patch correspondences by bilateral overlap, for one image level (as in 2D3D-MATR).
 
     Candidate pairs (i, j): valid nodes whose enclosing spheres (masked mean centre, max masked distance radius)
     satisfy ``|c_i - c_j| < rad_i + rad_j + r3d`` and whose pixel boxes come within ``r2d`` (both exact

@@ -1,4 +1,4 @@
-"""The 2D3D-MATR point backbone: a KPConv-FPN (spec §3.3).
+"""The 2D3D-MATR point backbone: a KPConv-FPN.
 
 Block table at ``num_stages = 4`` (c = ``init_channels``, r0 = ``init_radius``, s0 = ``init_sigma``; stage i uses
 radius r0 * 2^i and sigma s0 * 2^i):

@@ -1,4 +1,4 @@
-"""Coarse tokens, the cross-modal transformer and the post-transformer image pyramid (spec §3.4).
+"""Coarse tokens, the cross-modal transformer and the post-transformer image pyramid (as in 2D3D-MATR).
 
 - :class:`FourierEmbedding`: ``[x, sin(f0 x), cos(f0 x), sin(f1 x), cos(f1 x), ...]`` with f_l = 2^(k0 + l), no pi.
 - :class:`TransformerLayer`: post-norm attention + FFN (d -> 2d -> d, ReLU), no dropout.
@@ -113,7 +113,7 @@ class AttentionOutput(nn.Module):
 
 
 class TransformerLayer(nn.Module):
-    """Post-norm transformer layer (spec §3.4). q: (B, N, d); k, v: (B, M, d) -> (B, N, d). Also takes (N, d)."""
+    """Post-norm transformer layer (as in 2D3D-MATR). q: (B, N, d); k, v: (B, M, d) -> (B, N, d). Also takes (N, d)."""
 
     def __init__(self, d_model: int = 256, num_heads: int = 4):
         super().__init__()
@@ -218,7 +218,7 @@ class FusionModule(nn.Module):
 
 
 class FeaturePyramid(nn.Module):
-    """Post-transformer image pyramid (spec §3.4): s1 = x, s_{k+1} = BasicBlock(d, d, stride 2)(s_k), then a 1x1
+    """Post-transformer image pyramid (as in 2D3D-MATR): s1 = x, s_{k+1} = BasicBlock(d, d, stride 2)(s_k), then a 1x1
     ``latent_k`` conv on every level.
 
     forward(x (1, d, Hc, Wc)) -> (maps, tokens): maps = ``num_levels`` tensors (1, d, H_k, W_k) (24x32, 12x16, 6x8

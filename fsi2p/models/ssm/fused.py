@@ -19,24 +19,20 @@ Parallelism: the forward kernel is ``nogil`` and runs on disjoint channel ranges
 backward is a numba ``prange`` over (batch, group, channel tile) jobs on numba's threads (``NUMBA_NUM_THREADS``,
 ``numba.set_num_threads``), because only a parfor body gets ``noalias`` arguments (see :func:`_bwd_kernel`).
 
-Speed: numba cannot vectorise ``math.exp`` without Intel SVML, and exp of (L, E, N) dominates the scan. ``_exp``
-below is our own vectorisable exp (Cody–Waite range reduction, a degree-6 minimax polynomial in fp32 / degree-13
-Taylor in fp64, 2^k built by an integer bit-cast): < 1 ulp in fp32 and fp64 over the normal range (measured);
-``_softplus`` (≤ 3 ulp) avoids log1p the same way. Inlined into the kernels they take the kernels' ``reassoc``
-flag, which may fold the two-part ln2 (measured ≤ 2.5 ulp in fp32 there, so no rounding trick that reassociation
-would undo is used). The kernels use only ``reassoc/contract/nsz`` (no ``nnan``/``ninf``) so the N-sums
-vectorise, and ``error_model="numpy"`` so divisions carry no ZeroDivisionError branch (which blocks
-vectorisation).
+Exp and softplus are our own vectorisable versions (``_exp``, ``_softplus``): numba cannot vectorise ``math.exp``
+without Intel SVML, and the exp of every (t, e, n) element dominates the scan. Their accuracy and the kernels'
+measured speed are in docs/performance.md ("Selective scan").
 
 numba is optional: without it :data:`AVAILABLE` is False and :func:`selective_scan_fused` raises FsI2PError.
-Kernels use ``cache=True``: the first call per dtype compiles (about 4-8 s on 2 vCPUs), later processes load them
-from the cache in well under a second (see :func:`warmup` and benchmarks/scan.py).
+Kernels use ``cache=True``: the first call per dtype compiles, later processes load them from numba's cache (see
+:func:`warmup`). Their arguments are bundled in the named tuples below.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -60,6 +56,26 @@ except Exception as exc:  # pragma: no cover - exercised only without numba
 
 DEFAULT_CHUNK = 64  # recompute window of the backward: a (T, N) buffer stays in L1
 _FASTMATH = {"reassoc", "contract", "nsz"}
+
+# The kernels' arguments, bundled and named (numba passes namedtuples of arrays and scalars by value; the kernels
+# unpack them on entry, before any parallel loop, so the backward's parfor still sees plain array arguments).
+ScanInputs = namedtuple("ScanInputs", "u delta A B C D z delta_bias h0")
+"""u, delta, z: (b, E, L); A: (E, N); B, C: (b, G, L, N); D, delta_bias: (E,); h0: (b, E, N) (dummies when absent)."""
+ScanOptions = namedtuple("ScanOptions", "one has_z has_h0 softplus chunk keep")
+"""one: [1] in the compute dtype (numba types literals as fp64); chunk: T; keep: a backward will follow."""
+ScanOutputs = namedtuple("ScanOutputs", "y y_pregate chunk_states last_state dt softplus_grad sigmoid_z")
+"""y: (b, E, L); chunk_states: (b, E, L/T, N); last_state: (b, E, N); kept for the backward (each (b, E, L), written
+only when ``keep``): y_pregate (with z), dt, softplus_grad = softplus'(delta + bias) (with softplus), sigmoid_z."""
+BackwardInputs = namedtuple("BackwardInputs", "u dt softplus_grad sigmoid_z A B C D z y_pregate chunk_states "
+                                              "grad_y grad_last")
+"""The forward's inputs and kept arrays, and the output gradients grad_y (b, E, L), grad_last (b, E, N)."""
+BackwardOptions = namedtuple("BackwardOptions", "one has_z softplus chunk tiles")
+ScanGrads = namedtuple("ScanGrads", "du ddelta dz dA dD dbias dB dC dh0")
+"""du, ddelta, dz: (b, E, L); dA (b, E, N), dD, dbias (b, E) per batch; dB, dC (b, G, tiles, L, N) per channel tile
+(the caller sums both); dh0 (b, E, N)."""
+BackwardScratch = namedtuple("BackwardScratch", "states decays carry dA_acc skip_bias_acc step")
+"""Per job and channel slot s ∈ {0, 1}: states, decays (jobs, 2, T+1, N); carry, dA_acc (jobs, ts, N); skip_bias_acc
+(jobs, ts, 2); step (jobs, 2, 6, T): dt, dt·u, softplus', dy, sum_n g·B, sum_n A·w of the chunk's steps."""
 
 
 def _require() -> None:
@@ -203,21 +219,20 @@ if AVAILABLE:
 
         # ---------------------------------------------------------------- forward
         @njit(nogil=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-        def _fwd_kernel(j0, j1, u, delta, A, Bm, Cm, Dv, z, bias, h0, cst, has_z, has_h0, softplus, T, out, yz, hs,
-                        last, keep, dts, sps, sgz):
-            """u, delta, z, out: (b, E, L); A: (E, N); Bm, Cm: (b, G, L, N); Dv, bias: (E,); h0, last: (b, E, N);
-            hs: (b, E, nc, N) chunk-start states; yz: (b, E, L) pre-gate output, kept for the gate's backward (only
-            written with z and ``keep``); dts, sps, sgz: (b, E, L) dt, softplus'(delta + bias) and sigmoid(z),
-            written only when ``keep`` (a backward will follow) so the backward recomputes no per-step exp (sps only
-            with softplus, sgz only with z); cst = [1] in the compute dtype
-            (numba types literals as fp64).
-            Flags are runtime arguments so each dtype compiles once. Per chunk: a pre-pass over t (dt, dt·u), the
-            sequential pass (vectorised over n), a post-pass (skip, gate) — the t-passes vectorise over t."""
+        def _fwd_kernel(j0, j1, inputs, options, outputs):
+            """Jobs [j0, j1) of (batch, channel) pairs. ``inputs`` :class:`ScanInputs`, ``options``
+            :class:`ScanOptions`, ``outputs`` :class:`ScanOutputs` (shapes there); the kept arrays are written only
+            when ``keep``, so the backward recomputes no per-step exp. Flags are runtime values so each dtype compiles
+            once. Per chunk: a pre-pass over t (dt, dt·u), the sequential pass (vectorised over n), a post-pass
+            (skip, gate) — the t-passes vectorise over t."""
+            u, delta, A, Bm, Cm, Dv, z, bias, h0 = inputs
+            cst, has_z, has_h0, softplus, T, keep = options
+            out, y_pregate, chunk_states, last, dt_kept, softplus_grad, sigmoid_z = outputs
             nb, E, L = u.shape
             N = A.shape[1] if NS == 0 else NS  # NS: compile-time constant (0 = generic)
             G = Bm.shape[1]
             Eg = E // G
-            nc = hs.shape[2]
+            nc = chunk_states.shape[2]
             one = cst[0]
             zero = one - one
             for bd in range(j0, j1):  # jobs = (batch, channel) pairs; threads get disjoint ranges
@@ -241,7 +256,7 @@ if AVAILABLE:
                     t0u = np.uint64(t0)  # unsigned index: no wrap-around select, so the t-passes vectorise
                     tc = min(L, t0 + T) - t0
                     for n in range(N):
-                        hs[b, d, c, n] = h[n]
+                        chunk_states[b, d, c, n] = h[n]
                     db = delta[b, d, t0:t0 + tc]
                     for i in range(tc):
                         ti = t0u + np.uint64(i)
@@ -250,11 +265,11 @@ if AVAILABLE:
                         dtb[i] = dt
                         dtub[i] = dt * ub[ti]
                     if keep:  # for the backward: dt and softplus'(raw) = sigmoid(raw), so it runs no exp for them
-                        dsb = dts[b, d, t0:t0 + tc]
+                        dsb = dt_kept[b, d, t0:t0 + tc]
                         for i in range(tc):
                             dsb[i] = dtb[i]
                         if softplus:
-                            spb = sps[b, d, t0:t0 + tc]
+                            spb = softplus_grad[b, d, t0:t0 + tc]
                             for i in range(tc):
                                 raw = db[i] + bias_d
                                 spb[i] = one if raw > 20.0 else _sigmoid(raw, one)
@@ -271,8 +286,8 @@ if AVAILABLE:
                     if has_z:
                         zb = z[b, d, t0:t0 + tc]
                         if keep:  # the pre-gate output and sigmoid(z) are kept for the backward
-                            yzb = yz[b, d, t0:t0 + tc]
-                            sgb = sgz[b, d, t0:t0 + tc]
+                            yzb = y_pregate[b, d, t0:t0 + tc]
+                            sgb = sigmoid_z[b, d, t0:t0 + tc]
                             for i in range(tc):
                                 ti = t0u + np.uint64(i)
                                 v = yb[i] + Dd * ub[ti]
@@ -295,32 +310,26 @@ if AVAILABLE:
 
         # ---------------------------------------------------------------- backward
         @njit(parallel=True, fastmath=_FASTMATH, error_model="numpy", cache=True)
-        def _bwd_kernel(
-            u, dts, sps, sgz, A, Bm, Cm, Dv, z, yz, hs, gout, glast, cst, has_z, softplus, T, ntiles,
-            du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0,
-            hbuf, abuf, carry, dA_acc, sc_acc, tb,
-        ):
+        def _bwd_kernel(inputs, options, grads, scratch):
             """Gradients of the scan, in parallel (prange) over jobs = (batch, group, channel tile).
 
-            Inputs as in the forward (yz: its pre-gate output; dts, sps, sgz: its dt, softplus' and sigmoid(z)) plus
-            gout (b, E, L) and glast (b, E, N). Outputs: du,
-            ddelta, dz (b, E, L); dA_b (b, E, N), dD_b, dbias_b (b, E) per batch (summed by the caller); dB_t, dC_t
-            (b, G, ntiles, L, N) per channel tile (summed by the caller); dh0 (b, E, N).
-            Scratch, one slice per job and channel slot s ∈ {0, 1} (passed in, not allocated here): hbuf, abuf
-            (jobs, 2, T+1, N) — the chunk's states h_{t0-1..t1-1} and decays; tb (jobs, 2, 6, T) — dt, dt·u,
-            softplus', dy, sum_n g·B and sum_n A·w of the chunk's steps; carry, dA_acc (jobs, ts, N) — per channel
-            of the tile, the adjoint flowing in from the right and the dA sum; sc_acc (jobs, ts, 2) — the dD and
-            dbias sums.
+            ``inputs`` :class:`BackwardInputs`, ``options`` :class:`BackwardOptions`, ``grads`` :class:`ScanGrads`
+            (written here; per-batch and per-tile partials summed by the caller), ``scratch`` :class:`BackwardScratch`
+            (one slice per job and channel slot, passed in, not allocated here).
 
             Why prange and the scratch arguments: numba marks the arguments of a parfor body ``noalias`` when the
             body makes no array views, and only then can LLVM vectorise the fused adjoint loop (which writes six
             arrays) without per-row runtime overlap checks (measured 3x faster). Channels go through the adjoint in
             pairs: one read-modify-write of dB/dC serves two channels and two carry chains overlap (1.5x faster)."""
+            u, dt_kept, softplus_grad, sigmoid_z, A, Bm, Cm, Dv, z, y_pregate, chunk_states, gout, glast = inputs
+            cst, has_z, softplus, T, ntiles = options
+            du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0 = grads
+            states, decays, carry, dA_acc, skip_bias_acc, step = scratch
             nb, E, L = u.shape
             N = A.shape[1] if NS == 0 else NS  # NS: compile-time constant (0 = generic)
             G = Bm.shape[1]
             Eg = E // G
-            nc = hs.shape[2]
+            nc = chunk_states.shape[2]
             ts = -(-Eg // ntiles)  # channels per tile
             one = cst[0]
             zero = one - one
@@ -335,8 +344,8 @@ if AVAILABLE:
                     for n in range(N):
                         carry[job, k, n] = glast[b, d_lo + k, n]
                         dA_acc[job, k, n] = zero
-                    sc_acc[job, k, 0] = zero
-                    sc_acc[job, k, 1] = zero
+                    skip_bias_acc[job, k, 0] = zero
+                    skip_bias_acc[job, k, 1] = zero
                 # channel pairs outside, chunks inside: each pass streams its channels' (b, E, L) rows backwards
                 # (chunks outside read 256-byte pieces of 8 arrays at a page stride per channel: 1.15x slower)
                 for k0 in range(0, nd, 2):
@@ -353,36 +362,36 @@ if AVAILABLE:
                             # and sigmoid(z) come from the forward, so no exp runs here
                             for i in range(tc):
                                 ti = t0u + np.uint64(i)
-                                tb[job, s, 0, i] = dts[b, d, ti]
+                                step[job, s, 0, i] = dt_kept[b, d, ti]
                             if softplus:
                                 for i in range(tc):
                                     ti = t0u + np.uint64(i)
-                                    tb[job, s, 2, i] = sps[b, d, ti]
+                                    step[job, s, 2, i] = softplus_grad[b, d, ti]
                             for i in range(tc):
                                 ti = t0u + np.uint64(i)
-                                tb[job, s, 1, i] = tb[job, s, 0, i] * u[b, d, ti]
+                                step[job, s, 1, i] = step[job, s, 0, i] * u[b, d, ti]
                             if has_z:
                                 for i in range(tc):
                                     ti = t0u + np.uint64(i)
                                     zt = z[b, d, ti]
-                                    sg = sgz[b, d, ti]
+                                    sg = sigmoid_z[b, d, ti]
                                     go = gout[b, d, ti]
-                                    dz[b, d, ti] = go * yz[b, d, ti] * sg * (one + zt * (one - sg))
-                                    tb[job, s, 3, i] = go * zt * sg
+                                    dz[b, d, ti] = go * y_pregate[b, d, ti] * sg * (one + zt * (one - sg))
+                                    step[job, s, 3, i] = go * zt * sg
                             else:
                                 for i in range(tc):
                                     ti = t0u + np.uint64(i)
-                                    tb[job, s, 3, i] = gout[b, d, ti]
+                                    step[job, s, 3, i] = gout[b, d, ti]
                             # recompute the chunk's decays and states from its stored start state
                             for n in range(N):
-                                hbuf[job, s, 0, n] = hs[b, d, c, n]
+                                states[job, s, 0, n] = chunk_states[b, d, c, n]
                             for i in range(tc):
-                                dt = tb[job, s, 0, i]
-                                dtu = tb[job, s, 1, i]
+                                dt = step[job, s, 0, i]
+                                dtu = step[job, s, 1, i]
                                 for n in range(N):
                                     a = _exp(dt * A[d, n])
-                                    abuf[job, s, i, n] = a
-                                    hbuf[job, s, i + 1, n] = a * hbuf[job, s, i, n] + dtu * Bm[b, g, t0 + i, n]
+                                    decays[job, s, i, n] = a
+                                    states[job, s, i + 1, n] = a * states[job, s, i, n] + dtu * Bm[b, g, t0 + i, n]
                         # adjoint back through the chunk, every gradient term in one pass per step
                         if m == 2:
                             k1 = k0 + 1
@@ -390,12 +399,12 @@ if AVAILABLE:
                             d1 = d0 + 1
                             for i in range(tc - 1, -1, -1):
                                 t = t0 + i
-                                dt0 = tb[job, 0, 0, i]
-                                dtu0 = tb[job, 0, 1, i]
-                                dy0 = tb[job, 0, 3, i]
-                                dt1 = tb[job, 1, 0, i]
-                                dtu1 = tb[job, 1, 1, i]
-                                dy1 = tb[job, 1, 3, i]
+                                dt0 = step[job, 0, 0, i]
+                                dtu0 = step[job, 0, 1, i]
+                                dy0 = step[job, 0, 3, i]
+                                dt1 = step[job, 1, 0, i]
+                                dtu1 = step[job, 1, 1, i]
+                                dy1 = step[job, 1, 3, i]
                                 sgB0 = zero
                                 sAw0 = zero
                                 sgB1 = zero
@@ -405,73 +414,74 @@ if AVAILABLE:
                                     bb = Bm[b, g, t, n]
                                     gh0 = carry[job, k0, n] + dy0 * cc  # dL/dh_t
                                     gh1 = carry[job, k1, n] + dy1 * cc
-                                    dC_t[b, g, j, t, n] += dy0 * hbuf[job, 0, i + 1, n] + dy1 * hbuf[job, 1, i + 1, n]
+                                    dC_t[b, g, j, t, n] += (dy0 * states[job, 0, i + 1, n]
+                                                            + dy1 * states[job, 1, i + 1, n])
                                     dB_t[b, g, j, t, n] += gh0 * dtu0 + gh1 * dtu1
                                     sgB0 += gh0 * bb
                                     sgB1 += gh1 * bb
-                                    a0 = abuf[job, 0, i, n]
-                                    a1 = abuf[job, 1, i, n]
-                                    w0 = gh0 * a0 * hbuf[job, 0, i, n]
-                                    w1 = gh1 * a1 * hbuf[job, 1, i, n]
+                                    a0 = decays[job, 0, i, n]
+                                    a1 = decays[job, 1, i, n]
+                                    w0 = gh0 * a0 * states[job, 0, i, n]
+                                    w1 = gh1 * a1 * states[job, 1, i, n]
                                     dA_acc[job, k0, n] += dt0 * w0
                                     dA_acc[job, k1, n] += dt1 * w1
                                     sAw0 += A[d0, n] * w0
                                     sAw1 += A[d1, n] * w1
                                     carry[job, k0, n] = gh0 * a0  # dL/dh_{t-1} through h_t
                                     carry[job, k1, n] = gh1 * a1
-                                tb[job, 0, 4, i] = sgB0
-                                tb[job, 0, 5, i] = sAw0
-                                tb[job, 1, 4, i] = sgB1
-                                tb[job, 1, 5, i] = sAw1
+                                step[job, 0, 4, i] = sgB0
+                                step[job, 0, 5, i] = sAw0
+                                step[job, 1, 4, i] = sgB1
+                                step[job, 1, 5, i] = sAw1
                         else:
                             d0 = d_lo + k0
                             for i in range(tc - 1, -1, -1):
                                 t = t0 + i
-                                dt0 = tb[job, 0, 0, i]
-                                dtu0 = tb[job, 0, 1, i]
-                                dy0 = tb[job, 0, 3, i]
+                                dt0 = step[job, 0, 0, i]
+                                dtu0 = step[job, 0, 1, i]
+                                dy0 = step[job, 0, 3, i]
                                 sgB0 = zero
                                 sAw0 = zero
                                 for n in range(N):
                                     gh0 = carry[job, k0, n] + dy0 * Cm[b, g, t, n]
-                                    dC_t[b, g, j, t, n] += dy0 * hbuf[job, 0, i + 1, n]
+                                    dC_t[b, g, j, t, n] += dy0 * states[job, 0, i + 1, n]
                                     dB_t[b, g, j, t, n] += gh0 * dtu0
                                     sgB0 += gh0 * Bm[b, g, t, n]
-                                    a0 = abuf[job, 0, i, n]
-                                    w0 = gh0 * a0 * hbuf[job, 0, i, n]
+                                    a0 = decays[job, 0, i, n]
+                                    w0 = gh0 * a0 * states[job, 0, i, n]
                                     dA_acc[job, k0, n] += dt0 * w0
                                     sAw0 += A[d0, n] * w0
                                     carry[job, k0, n] = gh0 * a0
-                                tb[job, 0, 4, i] = sgB0
-                                tb[job, 0, 5, i] = sAw0
+                                step[job, 0, 4, i] = sgB0
+                                step[job, 0, 5, i] = sAw0
                         # t-pass: du, d(delta) and the dD / dbias sums from the per-step sums (vectorises over t)
                         for s in range(m):
                             d = d_lo + k0 + s
                             Dd = Dv[d]
                             for i in range(tc):
                                 ti = t0u + np.uint64(i)
-                                du[b, d, ti] = tb[job, s, 3, i] * Dd + tb[job, s, 0, i] * tb[job, s, 4, i]
+                                du[b, d, ti] = step[job, s, 3, i] * Dd + step[job, s, 0, i] * step[job, s, 4, i]
                             if softplus:
                                 for i in range(tc):
                                     ti = t0u + np.uint64(i)
-                                    ddt = tb[job, s, 5, i] + u[b, d, ti] * tb[job, s, 4, i]
-                                    ddelta[b, d, ti] = ddt * tb[job, s, 2, i]
+                                    ddt = step[job, s, 5, i] + u[b, d, ti] * step[job, s, 4, i]
+                                    ddelta[b, d, ti] = ddt * step[job, s, 2, i]
                             else:
                                 for i in range(tc):
                                     ti = t0u + np.uint64(i)
-                                    ddelta[b, d, ti] = tb[job, s, 5, i] + u[b, d, ti] * tb[job, s, 4, i]
+                                    ddelta[b, d, ti] = step[job, s, 5, i] + u[b, d, ti] * step[job, s, 4, i]
                             sD = zero
                             sb = zero
                             for i in range(tc):
                                 ti = t0u + np.uint64(i)
-                                sD += tb[job, s, 3, i] * u[b, d, ti]
+                                sD += step[job, s, 3, i] * u[b, d, ti]
                                 sb += ddelta[b, d, ti]
-                            sc_acc[job, k0 + s, 0] += sD
-                            sc_acc[job, k0 + s, 1] += sb
+                            skip_bias_acc[job, k0 + s, 0] += sD
+                            skip_bias_acc[job, k0 + s, 1] += sb
                 for k in range(nd):
                     d = d_lo + k
-                    dD_b[b, d] = sc_acc[job, k, 0]
-                    dbias_b[b, d] = sc_acc[job, k, 1]
+                    dD_b[b, d] = skip_bias_acc[job, k, 0]
+                    dbias_b[b, d] = skip_bias_acc[job, k, 1]
                     for n in range(N):
                         dA_b[b, d, n] = dA_acc[job, k, n]
                         dh0[b, d, n] = carry[job, k, n]
@@ -552,16 +562,16 @@ class _FusedScanFn(torch.autograd.Function):
             return np.empty((nb, E, L) if needed else tiny, npdt)
 
         gated = keep and z is not None
-        yz, dts, sps, sgz = kept(gated), kept(keep), kept(keep and softplus), kept(gated)
+        outputs = ScanOutputs(y=out, y_pregate=kept(gated), chunk_states=hs, last_state=last, dt=kept(keep),
+                              softplus_grad=kept(keep and softplus), sigmoid_z=kept(gated))
+        inputs = ScanInputs(_np(u), _np(delta), _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z if z is not None else dummy),
+                            _np(bias), _np(h0 if h0 is not None else dummy))
+        options = ScanOptions(one=np.ones(1, npdt), has_z=z is not None, has_h0=h0 is not None,
+                              softplus=bool(softplus), chunk=T, keep=keep)
         fwd, _ = kernels(N)
-        _run_jobs(
-            fwd, nb * E,
-            _np(u), _np(delta), _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z if z is not None else dummy), _np(bias),
-            _np(h0 if h0 is not None else dummy), np.ones(1, npdt), z is not None, h0 is not None, bool(softplus), T,
-            out, yz, hs, last, keep, dts, sps, sgz,
-        )
+        _run_jobs(fwd, nb * E, inputs, options, outputs)
         ctx.save_for_backward(u, A, Bt, Ct, Dv, z if z is not None else dummy)
-        ctx.hs, ctx.yz, ctx.dts, ctx.sps, ctx.sgz = hs, yz, dts, sps, sgz
+        ctx.kept = outputs
         ctx.flags = (z is not None, D is not None, delta_bias is not None, h0 is not None, bool(softplus), T)
         return torch.from_numpy(out), torch.from_numpy(last)
 
@@ -592,13 +602,15 @@ class _FusedScanFn(torch.autograd.Function):
         go = gout if gout is not None else torch.zeros_like(u)
         njobs, ts = nb * G * ntiles, -(-(E // G) // ntiles)
         _, bwd = kernels(N)
+        k = ctx.kept
         bwd(
-            _np(u), ctx.dts, ctx.sps, ctx.sgz, _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z), ctx.yz, ctx.hs,
-            _np(go.to(u.dtype)), _np(gl.to(u.dtype)), np.ones(1, dtype), has_z, softplus, T, ntiles,
-            du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0,
-            np.empty((njobs, 2, T + 1, N), dtype), np.empty((njobs, 2, T + 1, N), dtype),
-            np.empty((njobs, ts, N), dtype), np.empty((njobs, ts, N), dtype), np.empty((njobs, ts, 2), dtype),
-            np.empty((njobs, 2, 6, T), dtype),
+            BackwardInputs(_np(u), k.dt, k.softplus_grad, k.sigmoid_z, _np(A), _np(Bt), _np(Ct), _np(Dv), _np(z),
+                           k.y_pregate, k.chunk_states, _np(go.to(u.dtype)), _np(gl.to(u.dtype))),
+            BackwardOptions(one=np.ones(1, dtype), has_z=has_z, softplus=softplus, chunk=T, tiles=ntiles),
+            ScanGrads(du, ddelta, dz, dA_b, dD_b, dbias_b, dB_t, dC_t, dh0),
+            BackwardScratch(states=np.empty((njobs, 2, T + 1, N), dtype), decays=np.empty((njobs, 2, T + 1, N), dtype),
+                            carry=np.empty((njobs, ts, N), dtype), dA_acc=np.empty((njobs, ts, N), dtype),
+                            skip_bias_acc=np.empty((njobs, ts, 2), dtype), step=np.empty((njobs, 2, 6, T), dtype)),
         )
         torch.set_num_threads(torch_threads)
         t = torch.from_numpy

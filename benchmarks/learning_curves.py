@@ -93,7 +93,7 @@ def plot(runs: dict[str, list[dict[str, Any]]], path: Path) -> None:
     import cv2
     import numpy as np
 
-    from fsi2p.engine.logging import _draw_panel
+    from fsi2p.engine.logging import draw_panel
 
     colors = [(200, 80, 30), (30, 60, 200), (40, 160, 40), (150, 40, 150), (0, 140, 200)]
     panels = []
@@ -104,7 +104,7 @@ def plot(runs: dict[str, list[dict[str, Any]]], path: Path) -> None:
             if pts:
                 x, y = np.array(pts, dtype=float).T
                 series.append((x, y, colors[k % len(colors)], True))
-        panels.append(_draw_panel(title, series))
+        panels.append(draw_panel(title, series))
     grid = np.hstack(panels)
     legend = np.full((22, grid.shape[1], 3), 255, np.uint8)
     x = 8

@@ -159,7 +159,9 @@ def _metric_keys(rows: list[dict[str, Any]]) -> list[str]:
     return keys + (["lr"] if any(isinstance(r.get("lr"), float) for r in rows) else [])
 
 
-def _draw_panel(title: str, series: list[tuple[np.ndarray, np.ndarray, tuple[int, int, int], bool]]) -> np.ndarray:
+def draw_panel(title: str, series: list[tuple[np.ndarray, np.ndarray, tuple[int, int, int], bool]]) -> np.ndarray:
+    """One curve panel (H, W, 3) uint8: ``series`` of (x, y, BGR colour, draw point markers); shared by ``curves.png`` and
+    benchmarks/learning_curves.py."""
     import cv2
 
     w, h = _PANEL
@@ -211,9 +213,9 @@ def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike, columns: in
     for k in keys:
         tx, ty = _series(rows, "train", k)
         vx, vy = _series(rows, "val", k) if k != "lr" else (np.zeros(0), np.zeros(0))
-        panels.append(_draw_panel(k, [(tx, ty, _TRAIN_COLOR, False), (vx, vy, _VAL_COLOR, True)]))
+        panels.append(draw_panel(k, [(tx, ty, _TRAIN_COLOR, False), (vx, vy, _VAL_COLOR, True)]))
     if not panels:
-        panels = [_draw_panel("no metrics yet", [])]
+        panels = [draw_panel("no metrics yet", [])]
     columns = max(1, min(columns, len(panels)))
     while len(panels) % columns:
         panels.append(np.full_like(panels[0], 255))

@@ -28,3 +28,8 @@ def write_report(out: str | Path, stem: str, data: dict, lines: list[str]) -> No
     write_text(out / f"{stem}.json", json.dumps(data, indent=2) + "\n")
     write_text(out / f"{stem}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """Markdown table lines: the header, the rule and one line per row of cells."""
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import torch
-from _machine import write_report
+from _machine import table, write_report
 
 from fsi2p.config import apply_overrides, load_config
 from fsi2p.engine.inference import register_batch
@@ -115,13 +115,13 @@ def main(argv: list[str] | None = None) -> int:
             "threads": torch.get_num_threads(), "cpus": os.cpu_count(), "machine": platform.machine(),
             "load_average": os.getloadavg()}
     lines = ["# Training-iteration and inference time", "", f"`{meta['command']}` — torch {meta['torch']}, "
-             f"{meta['threads']} threads, {meta['cpus']} CPUs, load average {meta['load_average']}", "",
-             "| spec | image | points | params | data path (s) | train iter (s) | inference (s) | "
-             "train iter vs first |", "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['label']} | {r['image_size'][0]}x{r['image_size'][1]} | {r['points']} | "
-                     f"{r['parameters'] / 1e6:.2f} M | {r['data_s']:.3f} | {r['train_iteration_s']:.3f} | "
-                     f"{r['inference_s']:.3f} | {r['train_iteration_s'] / base['train_iteration_s']:.2f}x |")
+             f"{meta['threads']} threads, {meta['cpus']} CPUs, load average {meta['load_average']}", ""]
+    lines += table(["spec", "image", "points", "params", "data path (s)", "train iter (s)", "inference (s)",
+                    "train iter vs first"],
+                   [[r["label"], f"{r['image_size'][0]}x{r['image_size'][1]}", str(r["points"]),
+                     f"{r['parameters'] / 1e6:.2f} M", f"{r['data_s']:.3f}", f"{r['train_iteration_s']:.3f}",
+                     f"{r['inference_s']:.3f}", f"{r['train_iteration_s'] / base['train_iteration_s']:.2f}x"]
+                    for r in rows])
     write_report(args.out, "iteration", {"meta": meta, "rows": rows}, lines)
     return 0
 

@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _machine import write_report
+from _machine import table, write_report
 
 RECIPE = ["train.seed=1", "data.grayscale=false", "model.backbone.image_in_channels=3", "train.lr_schedule=iteration",
           "train.lr_step=1000", "model.loss.fine.max_samples=1024", "train.keep_epoch_checkpoints=false",
@@ -94,13 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"command": "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:])),
             "cpus": os.cpu_count(), "load_average_at_end": os.getloadavg(), "seconds": time.perf_counter() - t0}
     lines = ["# Steps per hour inside `fsi2p train`", "", f"`{meta['command']}` — {meta['cpus']} CPUs, "
-             f"{args.rounds} interleaved rounds of {args.steps} steps per variant", "",
-             "| variant | overrides / environment | s/step (median) | runs | steps/h | vs first | same losses |",
-             "|---|---|---|---|---|---|---|"]
-    for row in rows:
-        lines.append(f"| {row['label']} | `{row['items'] or '(defaults)'}` | {row['sec_per_step']:.3f} | "
-                     f"{', '.join(f'{x:.3f}' for x in row['runs'])} | {row['steps_per_hour']:.0f} | "
-                     f"{row['speedup']:.2f}x | {'yes' if row['same_losses_as_first'] else 'NO'} |")
+             f"{args.rounds} interleaved rounds of {args.steps} steps per variant", ""]
+    lines += table(["variant", "overrides / environment", "s/step (median)", "runs", "steps/h", "vs first",
+                    "same losses"],
+                   [[row["label"], f"`{row['items'] or '(defaults)'}`", f"{row['sec_per_step']:.3f}",
+                     ", ".join(f"{x:.3f}" for x in row["runs"]), f"{row['steps_per_hour']:.0f}",
+                     f"{row['speedup']:.2f}x", "yes" if row["same_losses_as_first"] else "NO"] for row in rows])
     write_report(args.out, "train_throughput", {"meta": meta, "rows": rows}, lines)
     return 0
 

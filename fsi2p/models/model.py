@@ -98,11 +98,12 @@ class I2PModel(nn.Module):
         self.fusion = FusionModule(image_coarse, point_coarse, t.d_model, t.heads, t.blocks, t.fourier_frequencies,
                                    grid_size=tuple(p.coarse_size))
         self.pyramid = FeaturePyramid(t.d_model, p.num_levels)
-        self.level_sizes = FeaturePyramid.level_sizes(tuple(p.coarse_size), p.num_levels)
+        self.precompute = GeometryPrecompute(cfg, depth_limit)  # the parameter-free part (patches, partition, GT)
+        self.level_sizes = self.precompute.level_sizes
         self.interaction = build_interaction(cfg, self.level_sizes)
-        self.coarse_loss = CoarseLoss(cfg.loss.coarse, cfg.loss.reference_overlap_bug)
-        self.precompute = GeometryPrecompute(cfg, depth_limit)
+        self.coarse_loss = self.precompute.coarse_loss
         self.fine_loss = FineLoss(cfg.loss.fine)
+        self.channels_last = False  # set_speed_options
         self.dino = None  # built last, so every other module's initialisation is the ResNet-only model's
         if b.image_encoder == "dinov2":
             from fsi2p.models.dinov2 import build_dinov2_encoder  # frozen ViT from local weights
@@ -144,7 +145,7 @@ class I2PModel(nn.Module):
         points = batch.points
 
         img_maps = self.image_backbone(image.contiguous(memory_format=torch.channels_last)
-                                       if getattr(self, "channels_last", False) else image)
+                                       if self.channels_last else image)
         if self.dino is not None:  # DINOv2 patch tokens added to the 1/8 map (zero at initialisation)
             img_maps = list(img_maps)
             absolute = image if batch.image_mean is None else image + batch.image_mean.view(-1, 1, 1, 1)

@@ -77,6 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None,
                         help="raw 7-Scenes-style folder (e.g. ../shared/data/sun3d-office) instead of synthetic rooms")
     parser.add_argument("--pairs", type=int, default=8, help="pairs to register (default 8)")
+    parser.add_argument("--split", choices=("all",) + tuple(SPLITS), default="all",
+                        help="register pairs of this split only (default: spread over all; with --data, pass "
+                             "test when the model was trained on that folder's other splits)")
     parser.add_argument("--check", action="store_true", help="only check the ground truth (no model)")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda, auto")
     parser.add_argument("--protocol", choices=tuple(PROTOCOLS), default=None,
@@ -117,8 +120,10 @@ def _prepare(args: argparse.Namespace, out: Path) -> Path:
     return out / "prepared"
 
 
-def _splits_with_pairs(prepared: Path) -> list[str]:
-    return [s for s in SPLITS if (prepared / "metadata" / f"{s}.pkl").is_file()]
+def _splits_with_pairs(prepared: Path, split: str = "all") -> list[str]:
+    """The prepared splits that hold pairs, restricted to ``split`` unless it is ``all``."""
+    wanted = SPLITS if split == "all" else (split,)
+    return [s for s in wanted if (prepared / "metadata" / f"{s}.pkl").is_file()]
 
 
 def _pick(n_total: int, n: int) -> list[int]:
@@ -128,9 +133,9 @@ def _pick(n_total: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, n)})
 
 
-def register_pairs(prepared: Path, checkpoint: str | None, n_pairs: int, pnp: str, seed: int, device: str
-                   ) -> tuple[list[dict[str, Any]], Any, dict[str, Any] | None]:
-    """Register up to ``n_pairs`` prepared pairs (spread over the splits) with the checkpoint.
+def register_pairs(prepared: Path, checkpoint: str | None, n_pairs: int, pnp: str, seed: int, device: str,
+                   split: str = "all") -> tuple[list[dict[str, Any]], Any, dict[str, Any] | None]:
+    """Register up to ``n_pairs`` prepared pairs (spread over the splits, or of ``split`` only) with the checkpoint.
 
     Returns (rows, registrator, best) where best holds the inputs and result of the most confident pair."""
     from fsi2p.api import Registrator
@@ -138,10 +143,11 @@ def register_pairs(prepared: Path, checkpoint: str | None, n_pairs: int, pnp: st
     from fsi2p.geometry import metrics as M
 
     reg = Registrator.from_checkpoint(checkpoint, device=device, warn=False)
-    datasets = [PairDataset(prepared, s) for s in _splits_with_pairs(prepared)]
+    datasets = [PairDataset(prepared, s) for s in _splits_with_pairs(prepared, split)]
     items = [(ds, i) for ds in datasets for i in range(len(ds))]
     if not items:
-        raise FsI2PError(f"{prepared}: no image/cloud pairs to register")
+        where = "" if split == "all" else f" in split {split!r}"
+        raise FsI2PError(f"{prepared}: no image/cloud pairs to register{where}")
     rows, best = [], None
     for k in _pick(len(items), n_pairs):
         ds, i = items[k]
@@ -208,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
     if args.check or not have_model:
         return _check_only(args, out, prepared, have_model)
 
-    rows, reg, best = register_pairs(prepared, args.checkpoint, args.pairs, args.pnp, args.seed, args.device)
+    rows, reg, best = register_pairs(prepared, args.checkpoint, args.pairs, args.pnp, args.seed, args.device,
+                                     args.split)
     print(f"[demo] registered {len(rows)} pair(s) with {reg.source} ({reg.cfg.name}), PnP {args.pnp}:")
     print(table(rows))
     s = summary(rows)
@@ -216,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
           f"pairs: RRE {_fmt(s['median_rre_deg_registered'], 2)} deg, RTE {_fmt(s['median_rte_m_registered'], 3)} m; "
           f"{s['median_seconds']:.2f} s per pair")
     files = {"demo.json": json_text({"checkpoint": reg.source, "config": reg.cfg.name, "pnp": args.pnp,
-                                     "data": args.data or "synthetic", "seed": args.seed,
+                                     "data": args.data or "synthetic", "split": args.split, "seed": args.seed,
                                      "protocol": None if args.data else args.protocol, "summary": s,
                                      "pairs": rows}).encode()}
     if best is not None:

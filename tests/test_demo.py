@@ -173,3 +173,21 @@ def test_card_names_the_demo_protocol(monkeypatch, tmp_path):
     (tmp_path / "demo.json").write_text(json.dumps({"protocol": "seen-rooms", "demo_rooms": 1}))
     monkeypatch.setattr(api, "DEMO_CHECKPOINT", fake)
     assert demo.card_demo(None) == ("seen-rooms", 1)
+
+
+
+
+def test_demo_split_registers_that_split_only(raw, toy_ckpt, tmp_path, capsys):
+    out = tmp_path / "train"
+    assert cli.main(["demo", "--data", str(raw), "--checkpoint", str(toy_ckpt), "--pairs", "3", "--out", str(out),
+                     "--split", "train"]) == 0
+    report = json.loads((out / "demo.json").read_text())
+    assert report["split"] == "train" and len(report["pairs"]) == 3
+    assert {r["split"] for r in report["pairs"]} == {"train"}
+    # the one-sequence room has no test pairs: one line, exit 2, no report
+    capsys.readouterr()
+    rc = cli.main(["demo", "--data", str(raw), "--checkpoint", str(toy_ckpt), "--out", str(tmp_path / "test"),
+                   "--split", "test"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no image/cloud pairs to register in split 'test'" in err and err.count("\n") == 1
+    assert not (tmp_path / "test" / "demo.json").exists()

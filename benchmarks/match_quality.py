@@ -11,6 +11,11 @@ are roughly right. Evaluations are compared side by side in one table (e.g. the 
 A pair with many roughly-right matches that still fails (RMSE ≥ the RR threshold) points at imprecise or
 clustered matches, i.e. the fine level, rather than at coarse matching; when the failed estimate is supported by
 more matches than the ground-truth pose, the errors are systematic and no RANSAC search would find the GT pose.
+Also per evaluation: the matches' reprojection residuals (median, share under 3 / 5 / 8 px, mean and median
+offset (u, v) over all matches: a convention error shows as an offset), whether the match score ranks good matches
+first (the 5-cm inlier ratio of the top 10 / 25 / 50 % by score), and with ``--raw`` (the synthetic raw folder an
+evaluation's data was prepared from) the inlier ratio per texture family of the surface under the matched pixel
+(re-rendered without noise from the scene seeds).
 Writes JSON + Markdown (``--out`` stem; ``--per-pair`` adds every pair's counts to the JSON).
 """
 
@@ -27,6 +32,10 @@ import numpy as np
 
 from fsi2p.geometry import se3
 from fsi2p.geometry.camera import project
+
+RESIDUAL_PX = (3.0, 5.0, 8.0)
+TOP_FRACTIONS = (0.1, 0.25, 0.5)
+IR_M = 0.05  # the protocol's inlier radius
 
 
 def roughly_right(points: np.ndarray, pixels: np.ndarray, T_gt: np.ndarray, K: np.ndarray, px: float) -> np.ndarray:
@@ -49,6 +58,96 @@ def pair_row(path: Path, px: float) -> dict[str, Any]:
             "rmse": float("nan") if rmse is None else float(rmse), "success": bool(m.get("rr", False))}
 
 
+def residuals(d: Any) -> np.ndarray:
+    """(M, 2) matched pixel minus the GT projection of the matched point, in pixels."""
+    return d["corr_pixels"] - project(se3.apply(d["T_gt"], d["corr_points"]), d["K"])
+
+
+def inlier_mask(d: Any) -> np.ndarray:
+    """(M,) bool: the protocol's IR test (the point within 5 cm of the back-projected pixel, which has depth)."""
+    q = d["camera_points"]
+    return (np.linalg.norm(se3.apply(d["T_gt"], d["corr_points"]) - q, axis=1) < IR_M) & np.any(q != 0, axis=1)
+
+
+def residual_summary(files: list[Path]) -> dict[str, Any]:
+    """Pooled reprojection residuals and the score ranking of all matches of an evaluation."""
+    res, top = [], {f: [] for f in (*TOP_FRACTIONS, 1.0)}
+    for f in files:
+        d = np.load(f)
+        if not len(d["corr_points"]):
+            continue
+        res.append(residuals(d))
+        ok, order = inlier_mask(d), np.argsort(-d["corr_scores"], kind="stable")
+        for frac in top:
+            top[frac].append(float(ok[order[:max(1, int(len(order) * frac))]].mean()))
+    if not res:
+        return {"matches": 0}
+    r = np.concatenate(res)
+    n = np.linalg.norm(r, axis=1)
+    return {"matches": int(len(r)), "median_px": float(np.median(n)),
+            "share_under_px": {f"{t:g}": float((n < t).mean()) for t in RESIDUAL_PX},
+            "mean_offset_uv": [float(x) for x in r.mean(0)], "median_offset_uv": [float(x) for x in np.median(r, 0)],
+            "ir_of_top_by_score": {f"{k:g}": float(np.mean(v)) for k, v in top.items()}}
+
+
+class ReferenceFrames:
+    """Noise-free re-renders of the reference frames of a prepared synthetic dataset (its images' frames).
+
+    raw: the synthetic raw folder (synth.json: seed, K, render size); prepared: the ``fsi2p prepare`` output
+    (prepare.json: frames per fragment, reference frame)."""
+
+    def __init__(self, raw: Path, prepared: Path) -> None:
+        from fsi2p.data.prepare import reference_position
+
+        self.raw = raw
+        self.desc = json.loads((raw / "synth.json").read_text())
+        prep = json.loads((prepared / "prepare.json").read_text())["arguments"]
+        self.F = int(prep["frames_per_fragment"])
+        self.ref = reference_position(self.F, prep["reference"])
+        self.K = np.asarray(self.desc["K"], float)
+        self.size = int(self.desc["height"]), int(self.desc["width"])
+        self.scenes: dict[str, Any] = {}
+
+    def scene(self, name: str) -> Any:
+        from fsi2p.data.synth_scene import make_scene
+
+        if name not in self.scenes:  # the scene seed as fsi2p.data.synth.generate draws it
+            self.scenes[name] = make_scene([self.desc["seed"], 1, int(name.rsplit("_", 1)[1])], name)
+        return self.scenes[name]
+
+    def render(self, name: str, image_id: str) -> Any:
+        """The Frame (render size) of image ``image_id`` = "<sequence>-<fragment>" of scene ``name``."""
+        from fsi2p.data.synth_render import render_frame
+
+        seq, frag = image_id.split("-")
+        poses = sorted((self.raw / name / f"seq-{seq}").glob("frame-*.pose.txt"))
+        pose = np.loadtxt(poses[int(frag) * self.F + self.ref])
+        return render_frame(self.scene(name), pose, self.K, *self.size, noise=False)
+
+
+def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: int) -> dict[str, Any]:
+    """Share of matches, share of image area and 5-cm inlier ratio per texture family of the matched surface
+    (model_width: the image width the model ran at; matched pixels are mapped to the render size)."""
+    frames = ReferenceFrames(raw, prepared)
+    h, w = frames.size
+    scale = w / model_width
+    stats: dict[str, list[float]] = {}
+    for f in files:
+        d = np.load(f)
+        name = str(d["scene"])
+        fam = frames.scene(name).surface_family(frames.render(name, str(d["image_id"])).surface)
+        uv = np.clip(np.rint((d["corr_pixels"] + 0.5) * scale - 0.5).astype(int), 0, [w - 1, h - 1])
+        matched, ok = fam[uv[:, 1], uv[:, 0]], inlier_mask(d)
+        for k in set(fam.reshape(-1)):
+            s = stats.setdefault(str(k), [0.0, 0.0, 0.0])
+            s[0] += float((matched == k).sum())
+            s[1] += float(ok[matched == k].sum())
+            s[2] += float((fam == k).sum())
+    n_match, n_px = sum(s[0] for s in stats.values()), sum(s[2] for s in stats.values())
+    return {k: {"share_of_matches": s[0] / max(n_match, 1), "share_of_image": s[2] / max(n_px, 1),
+                "ir": s[1] / s[0] if s[0] else float("nan")} for k, s in sorted(stats.items())}
+
+
 def summarise(rows: list[dict[str, Any]], min_right: int) -> dict[str, Any]:
     many = [r for r in rows if r["right"] >= min_right]
     frac = [r["inliers_right"] / r["inliers"] for r in many if r["inliers"]]
@@ -69,12 +168,18 @@ def summarise(rows: list[dict[str, Any]], min_right: int) -> dict[str, Any]:
     }
 
 
-def analyse(eval_dir: Path, px: float, min_right: int) -> dict[str, Any]:
+def analyse(eval_dir: Path, px: float, min_right: int, raw: Path | None = None) -> dict[str, Any]:
     files = sorted((eval_dir / "pairs").glob("*/*.npz"))
     if not files:
         raise SystemExit(f"error: {eval_dir}: no pairs/<scene>/*.npz (run fsi2p eval --out {eval_dir} first)")
     rows = [pair_row(f, px) for f in files]
-    return {"eval": str(eval_dir), "summary": summarise(rows, min_right), "pairs": rows}
+    out = {"eval": str(eval_dir), "summary": summarise(rows, min_right), "residuals": residual_summary(files),
+           "pairs": rows}
+    if raw is not None:
+        settings = json.loads((eval_dir / "metrics.json").read_text())["settings"]
+        out["families"] = family_summary(files, raw, Path(settings["data"]["root"]),
+                                         int(settings["data"]["image_size"][1]))
+    return out
 
 
 def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: str) -> str:
@@ -91,6 +196,28 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
                      f"{s['mean_right_fraction']:.3f} | {s['pairs_with_many_right']} | {s['registered']} "
                      f"({s['registered_among_many_right']}) | {s['inliers_right_fraction_among_many_right']:.2f} | "
                      f"{s['failed_many_right_estimate_explains_more']} | {s['max_right']} |")
+    lines += ["", "Reprojection residuals of all matches (matched pixel minus the GT projection of the matched point) "
+              "and the 5-cm inlier ratio of the best-scored matches:", "",
+              "| eval | matches | median px | " + " | ".join(f"< {t:g} px" for t in RESIDUAL_PX)
+              + " | mean offset (u, v) px | median offset (u, v) px | "
+              + " | ".join(f"IR top {f:.0%}" for f in TOP_FRACTIONS) + " | IR all |",
+              "|---" * (6 + len(RESIDUAL_PX) + len(TOP_FRACTIONS)) + "|"]
+    for r in results:
+        q = r["residuals"]
+        if not q["matches"]:
+            continue
+        lines.append(f"| {r['eval']} | {q['matches']} | {q['median_px']:.2f} | "
+                     + " | ".join(f"{q['share_under_px'][f'{t:g}']:.3f}" for t in RESIDUAL_PX)
+                     + " | ({:+.2f}, {:+.2f}) | ({:+.2f}, {:+.2f}) | ".format(*q["mean_offset_uv"], *q["median_offset_uv"])
+                     + " | ".join(f"{q['ir_of_top_by_score'][f'{f:g}']:.3f}" for f in (*TOP_FRACTIONS, 1.0)) + " |")
+    fam = [r for r in results if "families" in r]
+    if fam:
+        lines += ["", "By texture family of the surface under the matched pixel (synthetic scenes, `--raw`):", "",
+                  "| eval | family | share of matches | share of image | IR (5 cm) |", "|---|---|---|---|---|"]
+        for r in fam:
+            for k, v in r["families"].items():
+                lines.append(f"| {r['eval']} | {k} | {v['share_of_matches']:.3f} | {v['share_of_image']:.3f} | "
+                             f"{v['ir']:.3f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -101,8 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-right", type=int, default=20, help="right matches that make a pair 'many right'")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "match-quality")
     ap.add_argument("--per-pair", action="store_true", help="also write every pair's counts into the JSON")
+    ap.add_argument("--raw", type=Path, default=None,
+                    help="synthetic raw folder the evaluated data was prepared from: adds the per-texture-family table")
     args = ap.parse_args(argv)
-    results = [analyse(e, args.px, args.min_right) for e in args.evals]
+    results = [analyse(e, args.px, args.min_right, args.raw) for e in args.evals]
     if not args.per_pair:
         results = [{k: v for k, v in r.items() if k != "pairs"} for r in results]
     command = "python benchmarks/match_quality.py " + " ".join(sys.argv[1:] if argv is None else argv)

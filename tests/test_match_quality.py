@@ -10,8 +10,10 @@ import numpy as np
 from bench_scripts import load_benchmark
 
 
-def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bool) -> None:
-    """Points 2 m in front of an identity camera; pixel i is shifted by offsets_px[i] from its true projection."""
+def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bool,
+                scores: list[float] | None = None) -> None:
+    """Points 2 m in front of an identity camera; pixel i is shifted by offsets_px[i] (in u) from its true
+    projection; its back-projected camera point is the true one moved by offset_px / 100 m (1 px = 1 cm)."""
     K = np.array([[200.0, 0, 128], [0, 200.0, 96], [0, 0, 1]])
     T = np.eye(4)
     T[:3, 3] = [0.1, 0.0, 0.0]  # cloud -> camera: a 10 cm shift, so the GT transform is not the identity
@@ -23,8 +25,10 @@ def _write_pair(path: Path, offsets_px: list[float], inliers: list[bool], rr: bo
     path.parent.mkdir(parents=True, exist_ok=True)
     T_est = T.copy()
     T_est[:3, 3] += [0.0, 0.3, 0.0]  # a wrong estimate: 30 px off in v, so it supports none of the matches
+    camera_points = cam + np.array(offsets_px)[:, None] * [0.01, 0.0, 0.0]
+    scores = np.linspace(1.0, 0.1, n) if scores is None else np.array(scores)
     np.savez(path, corr_points=pts, corr_pixels=pix, T_gt=T, T_est=T_est, K=K, inliers=np.array(inliers),
-             metrics=np.array(json.dumps(metrics)))
+             camera_points=camera_points, corr_scores=scores, metrics=np.array(json.dumps(metrics)))
 
 
 def test_counts_right_matches_and_inliers(tmp_path):
@@ -76,3 +80,39 @@ def test_flags_failures_that_the_estimate_explains_better(tmp_path):
     res = mq.analyse(ev, px=3.0, min_right=0)
     assert (res["pairs"][0]["right"], res["pairs"][0]["support_estimate"]) == (0, 4)
     assert res["summary"]["failed_many_right_estimate_explains_more"] == 1
+
+
+def test_residuals_offsets_and_score_ranking(tmp_path):
+    """Residuals are matched pixel minus GT projection; IR of the top-scored matches uses the 5-cm test."""
+    mq = load_benchmark("match_quality")
+    ev = tmp_path / "eval"
+    # 4 matches 1, 2, 6, 10 px off in u (1, 2, 6, 10 cm in 3D): two within 5 cm; the best-scored ones are the far ones
+    _write_pair(ev / "pairs" / "s1" / "a.npz", [1.0, 2.0, 6.0, 10.0], [True] * 4, False, scores=[0.1, 0.2, 0.9, 0.8])
+    q = mq.analyse(ev, px=8.0, min_right=1)["residuals"]
+    assert q["matches"] == 4 and abs(q["median_px"] - 4.0) < 1e-6
+    assert q["share_under_px"] == {"3": 0.5, "5": 0.5, "8": 0.75}
+    assert np.allclose(q["mean_offset_uv"], [4.75, 0.0], atol=1e-6)
+    assert q["ir_of_top_by_score"]["0.5"] == 0.0 and q["ir_of_top_by_score"]["1"] == 0.5
+
+
+def test_reference_frames_re_render_the_prepared_images(tmp_path):
+    """The noise-free re-render of a pair's image frame has the prepared depth (so families come from that view)."""
+    import cv2
+
+    from fsi2p.data.dataset import PairDataset
+    from fsi2p.data.prepare import prepare
+    from fsi2p.data.synth import generate
+
+    mq = load_benchmark("match_quality")
+    generate(tmp_path / "raw", scenes=1, frames=20, seed=3, height=96, width=128, sequences=1, progress=False)
+    prepare("7scenes", tmp_path / "raw", tmp_path / "prep", frames_per_fragment=10, min_overlap=0.3, verbose=False)
+    entry = PairDataset(tmp_path / "prep", "train").entries[-1]
+    name, seq, image = entry["image_file"].split("/")
+    image_id = f"{seq.split('-')[1]}-{image.split('_')[1].split('.')[0]}"
+    frames = mq.ReferenceFrames(tmp_path / "raw", tmp_path / "prep")
+    depth = frames.render(name, image_id).depth_true
+    stored = cv2.imread(str(tmp_path / "prep" / "data" / entry["depth_file"]), cv2.IMREAD_UNCHANGED) / 1000.0
+    both = (stored > 0) & (depth > 0)
+    assert both.mean() > 0.5 and np.median(np.abs(stored[both] - depth[both])) < 0.01
+    other = frames.render(name, f"{seq.split('-')[1]}-{1 - int(image_id.split('-')[1]):03d}").depth_true
+    assert np.median(np.abs(stored[both] - other[both])) > 0.01  # the other fragment's frame differs

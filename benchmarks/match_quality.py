@@ -206,9 +206,9 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
         q = r["residuals"]
         if not q["matches"]:
             continue
+        offsets = "({:+.2f}, {:+.2f}) | ({:+.2f}, {:+.2f})".format(*q["mean_offset_uv"], *q["median_offset_uv"])
         lines.append(f"| {r['eval']} | {q['matches']} | {q['median_px']:.2f} | "
-                     + " | ".join(f"{q['share_under_px'][f'{t:g}']:.3f}" for t in RESIDUAL_PX)
-                     + " | ({:+.2f}, {:+.2f}) | ({:+.2f}, {:+.2f}) | ".format(*q["mean_offset_uv"], *q["median_offset_uv"])
+                     + " | ".join(f"{q['share_under_px'][f'{t:g}']:.3f}" for t in RESIDUAL_PX) + f" | {offsets} | "
                      + " | ".join(f"{q['ir_of_top_by_score'][f'{f:g}']:.3f}" for f in (*TOP_FRACTIONS, 1.0)) + " |")
     fam = [r for r in results if "families" in r]
     if fam:

@@ -245,9 +245,10 @@ def _check_only(args: argparse.Namespace, out: Path, prepared: Path, have_model:
 
     if not have_model:
         print("[demo] no checkpoint in this install: checking the ground truth only")
-    split = _splits_with_pairs(prepared)
+    split = _splits_with_pairs(prepared, args.split)
     if not split:
-        raise FsI2PError(f"{prepared}: no image/cloud pairs")
+        where = "" if args.split == "all" else f" in split {args.split!r}"
+        raise FsI2PError(f"{prepared}: no image/cloud pairs{where}")
     print(f"[demo] ground-truth check: cloud vs depth, PnP ({args.pnp}) on GT correspondences")
     report = check(prepared, split=split[0], max_pairs=args.pairs, backend=args.pnp, output=out / "check.json")
     print(f"[demo] wrote {out / 'check.json'}")

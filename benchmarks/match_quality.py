@@ -32,10 +32,10 @@ import numpy as np
 
 from fsi2p.geometry import se3
 from fsi2p.geometry.camera import project
+from fsi2p.geometry.metrics import inlier_mask
 
 RESIDUAL_PX = (3.0, 5.0, 8.0)
 TOP_FRACTIONS = (0.1, 0.25, 0.5)
-IR_M = 0.05  # the protocol's inlier radius
 
 
 def roughly_right(points: np.ndarray, pixels: np.ndarray, T_gt: np.ndarray, K: np.ndarray, px: float) -> np.ndarray:
@@ -63,10 +63,9 @@ def residuals(d: Any) -> np.ndarray:
     return d["corr_pixels"] - project(se3.apply(d["T_gt"], d["corr_points"]), d["K"])
 
 
-def inlier_mask(d: Any) -> np.ndarray:
-    """(M,) bool: the protocol's IR test (the point within 5 cm of the back-projected pixel, which has depth)."""
-    q = d["camera_points"]
-    return (np.linalg.norm(se3.apply(d["T_gt"], d["corr_points"]) - q, axis=1) < IR_M) & np.any(q != 0, axis=1)
+def protocol_inliers(d: Any) -> np.ndarray:
+    """(M,) bool: the protocol's 5-cm IR test of each match of a pair file."""
+    return inlier_mask(d["corr_points"], d["camera_points"], d["T_gt"])
 
 
 def residual_summary(files: list[Path]) -> dict[str, Any]:
@@ -77,7 +76,7 @@ def residual_summary(files: list[Path]) -> dict[str, Any]:
         if not len(d["corr_points"]):
             continue
         res.append(residuals(d))
-        ok, order = inlier_mask(d), np.argsort(-d["corr_scores"], kind="stable")
+        ok, order = protocol_inliers(d), np.argsort(-d["corr_scores"], kind="stable")
         for frac in top:
             top[frac].append(float(ok[order[:max(1, int(len(order) * frac))]].mean()))
     if not res:
@@ -109,10 +108,10 @@ class ReferenceFrames:
         self.scenes: dict[str, Any] = {}
 
     def scene(self, name: str) -> Any:
-        from fsi2p.data.synth_scene import make_scene
+        from fsi2p.data.synth import room_scene
 
-        if name not in self.scenes:  # the scene seed as fsi2p.data.synth.generate draws it
-            self.scenes[name] = make_scene([self.desc["seed"], 1, int(name.rsplit("_", 1)[1])], name)
+        if name not in self.scenes:
+            self.scenes[name] = room_scene(self.desc["seed"], int(name.rsplit("_", 1)[1]), name)
         return self.scenes[name]
 
     def render(self, name: str, image_id: str) -> Any:
@@ -137,7 +136,7 @@ def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: in
         name = str(d["scene"])
         fam = frames.scene(name).surface_family(frames.render(name, str(d["image_id"])).surface)
         uv = np.clip(np.rint((d["corr_pixels"] + 0.5) * scale - 0.5).astype(int), 0, [w - 1, h - 1])
-        matched, ok = fam[uv[:, 1], uv[:, 0]], inlier_mask(d)
+        matched, ok = fam[uv[:, 1], uv[:, 0]], protocol_inliers(d)
         for k in set(fam.reshape(-1)):
             s = stats.setdefault(str(k), [0.0, 0.0, 0.0])
             s[0] += float((matched == k).sum())

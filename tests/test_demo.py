@@ -175,8 +175,6 @@ def test_card_names_the_demo_protocol(monkeypatch, tmp_path):
     assert demo.card_demo(None) == ("seen-rooms", 1)
 
 
-
-
 def test_demo_split_registers_that_split_only(raw, toy_ckpt, tmp_path, capsys):
     out = tmp_path / "train"
     assert cli.main(["demo", "--data", str(raw), "--checkpoint", str(toy_ckpt), "--pairs", "3", "--out", str(out),

@@ -292,6 +292,12 @@ def _description(fmt: str, seed: int, scenes: int, frames: int, n_sequences: int
     return desc
 
 
+def room_scene(seed: int, index: int, name: str) -> Scene:
+    """Room ``index`` of a dataset rendered with ``seed``, exactly as :func:`generate` builds it (rooms are seeded by
+    index, so any room can be rebuilt alone)."""
+    return make_scene([seed, 1, index], name)
+
+
 def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, frames: int = 100, seed: int = 0,
              height: int = 480, width: int = 640, sequences: int = 2, noise: bool = True, progress: bool = True,
              workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None,
@@ -330,7 +336,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
         writer = (_SevenScenesWriter if fmt == "7scenes" else _RgbdV2Writer)(tmp, K)
         for si in range(scenes):
             name = writer.scene_name(si)
-            scene = make_scene([seed, 1, si], name)
+            scene = room_scene(seed, si, name)
             scene_objs.append(scene)
             focus = make_focus(scene, [seed, 4, si]) if trajectories == "focus" else None
             seq_desc = []

@@ -51,26 +51,31 @@ def registration_rmse(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -
     return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
 
 
-def inlier_ratio(cloud_points: np.ndarray, camera_points: np.ndarray, T_gt: np.ndarray,
-                 threshold: float = IR_THRESHOLD) -> float:
-    """mean(||T_gt p - q|| < threshold) over matches.
+def inlier_mask(cloud_points: np.ndarray, camera_points: np.ndarray, T_gt: np.ndarray,
+                threshold: float = IR_THRESHOLD) -> np.ndarray:
+    """(M,) bool: ||T_gt p - q|| < threshold for each match.
 
     cloud_points: (M, 3) matched points in the cloud frame (p).
     camera_points: (M, 3) back-projected 3D points of the matched pixels in the camera frame (q); pixels without
-    depth have q = (0, 0, 0) and always count as outliers. Empty -> 0.
+    depth have q = (0, 0, 0) and always count as outliers.
     """
     p = np.asarray(cloud_points, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(camera_points, dtype=np.float64).reshape(-1, 3)
     if p.shape[0] != q.shape[0]:
         raise FsI2PError(f"inlier_ratio got {p.shape[0]} cloud points but {q.shape[0]} camera points")
-    if p.shape[0] == 0:
-        return 0.0
     T_gt = np.asarray(T_gt, dtype=np.float64)
     dist = np.linalg.norm(p @ T_gt[:3, :3].T + T_gt[:3, 3] - q, axis=1)
     # The reference relies on q = 0 being far from any transformed point; we make it explicit (same result
     # unless a cloud point sits within `threshold` of the camera centre).
     has_depth = np.any(q != 0.0, axis=1)
-    return float(np.mean((dist < threshold) & has_depth))
+    return (dist < threshold) & has_depth
+
+
+def inlier_ratio(cloud_points: np.ndarray, camera_points: np.ndarray, T_gt: np.ndarray,
+                 threshold: float = IR_THRESHOLD) -> float:
+    """mean(:func:`inlier_mask`) over matches (the protocol's IR); empty -> 0."""
+    mask = inlier_mask(cloud_points, camera_points, T_gt, threshold)
+    return float(np.mean(mask)) if mask.size else 0.0
 
 
 def evaluate_pair(T_gt: np.ndarray, T_est: np.ndarray | None, cloud_points: np.ndarray,

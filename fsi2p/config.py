@@ -196,6 +196,9 @@ class PolicyConfig:
     hidden: int = 128  # policy MLP width: LN(4C) -> Linear(4C, hidden) -> ReLU -> Linear(hidden, l_max + 1)
     reward_delta: float = 1e-6  # R = 1 / (L_i + delta)
     baseline_momentum: float = 0.9  # EMA baseline B <- m B + (1 - m) R (paper: epsilon = 1 - m)
+    # Remedies for a policy that stays uniform or collapses (not in the paper; both off = the paper's loss):
+    entropy_weight: float = 0.0  # beta: L_r -= beta * sum_k H(pi_k), an exploration bonus
+    advantage_norm: bool = False  # divide R - B by the EMA of (R - B)^2's square root (reward scaling)
 
 
 @dataclass
@@ -744,3 +747,5 @@ def _validate_interaction(m: ModelConfig) -> None:
         raise FsI2PError(f"model.policy.reward_delta must be > 0, got {pc.reward_delta}")
     if not 0.0 <= pc.baseline_momentum < 1.0:
         raise FsI2PError(f"model.policy.baseline_momentum must be in [0, 1), got {pc.baseline_momentum}")
+    if pc.entropy_weight < 0:
+        raise FsI2PError(f"model.policy.entropy_weight must be >= 0, got {pc.entropy_weight}")

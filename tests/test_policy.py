@@ -136,3 +136,48 @@ def test_mmd_zero_for_identical_and_grows_with_a_mean_shift():
     shift[0] = 3.0
     torch.testing.assert_close(mmd(x, x + shift, kernel="linear"), torch.tensor(3.0, dtype=torch.float64))
     assert float(mmd(x, y + 1.0, squared=True)) == pytest.approx(float(mmd(x, y + 1.0)) ** 2, rel=1e-9)
+
+
+def test_entropy_bonus_and_advantage_normalisation_math():
+    dlas = DLAS(4, num_levels=1, l_max=3, hidden=8, baseline_momentum=0.9, loss_weights=(1.0, 1.0),
+                entropy_weight=0.5, advantage_norm=True)
+    assert float(dlas.advantage_var) == 1.0 and "advantage_var" in dlas.state_dict()
+    log_prob = torch.tensor(-1.5, requires_grad=True)
+    entropy = torch.tensor(1.2, requires_grad=True)
+    first = dlas.loss(torch.tensor(0.5), log_prob, entropy)  # advantage 0: V = 0.9, L_r = -0.5 * 1.2
+    torch.testing.assert_close(first["policy_loss"], torch.tensor(-0.6), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(dlas.advantage_var, torch.tensor(0.9))
+    second = dlas.loss(torch.tensor(0.25), log_prob, entropy)  # R = 4, B = 2: V = 0.81 + 0.1 * 4 = 1.21
+    torch.testing.assert_close(dlas.advantage_var, torch.tensor(1.21), rtol=1e-5, atol=1e-5)
+    scaled = 2.0 / 1.1
+    torch.testing.assert_close(second["policy_loss"], torch.tensor(-scaled * -1.5 - 0.5 * 1.2), rtol=1e-5,
+                               atol=1e-5)
+    second["loss_total"].backward()
+    torch.testing.assert_close(entropy.grad, torch.tensor(-0.5))  # d L_total / d H = -xi2 * beta
+    dlas.eval()
+    dlas.loss(torch.tensor(0.01), log_prob, entropy)  # validation leaves V alone
+    torch.testing.assert_close(dlas.advantage_var, torch.tensor(1.21), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="needs the policy entropy"):
+        dlas.loss(torch.tensor(0.5), log_prob)
+    assert "advantage_var" not in DLAS(4, num_levels=1, l_max=3, hidden=8).state_dict()  # paper loss: same keys
+
+
+def test_entropy_bonus_keeps_the_policy_from_collapsing():
+    """A constant reward gap pulls one depth; with a strong entropy bonus the policy stays spread."""
+    torch.manual_seed(0)
+    states = torch.randn(1, 16)
+
+    def train(beta: float) -> float:
+        dlas = DLAS(4, num_levels=1, l_max=3, hidden=8, entropy_weight=beta)
+        opt = torch.optim.Adam(dlas.parameters(), lr=0.05)
+        for _ in range(200):
+            d = dlas(states)
+            matching = torch.tensor(0.1 if int(d.actions[0]) == 2 else 1.0)
+            out = dlas.loss(matching, d.log_prob, d.entropy)
+            opt.zero_grad()
+            out["loss_total"].backward()
+            opt.step()
+        return float(dlas(states).probs[0].max().detach())
+
+    assert train(0.0) > 0.9
+    assert train(5.0) < 0.6

@@ -360,6 +360,10 @@ def _is_union(tp: Any) -> bool:
     return typing.get_origin(tp) in (Union, types.UnionType)
 
 
+# YAML 1.1 reads these words as booleans; a Literal field that has the word as a choice gets the word back
+_YAML_BOOL_WORDS = {False: ("off", "no", "false"), True: ("on", "yes", "true")}
+
+
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     """Check/convert ``value`` (parsed from YAML) to the annotated type ``tp``; raise FsI2PError naming ``key``."""
     bad = FsI2PError(f"{key}: expected {_type_name(tp)}, got {value!r}")
@@ -383,6 +387,10 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         raise bad
     if origin is Literal:
         choices = typing.get_args(tp)
+        if isinstance(value, bool):  # `train.amp=off` arrives as False
+            words = [w for w in _YAML_BOOL_WORDS[value] if w in choices]
+            if words:
+                return words[0]
         if value in choices:
             return value
         raise FsI2PError(f"{key}: expected one of {', '.join(repr(c) for c in choices)}, got {value!r}")

@@ -151,3 +151,14 @@ def test_every_field_has_a_supported_type():
         if dataclasses.is_dataclass(section):
             assert config_from_dict(config_to_dict(section), type(section)) == section
     assert DataConfig().neighbor_limits is None
+
+
+def test_yaml_boolean_words_reach_literal_fields_as_words(tmp_path):
+    """YAML 1.1 reads `off` as False: `train.amp=off` (command line or file) must still mean "off"."""
+    cfg = apply_overrides(load_config("baseline-cpu-small"), ["train.amp=bf16", "train.amp=off"])
+    assert cfg.train.amp == "off"
+    path = tmp_path / "c.yaml"
+    path.write_text("inherit: baseline-cpu-small\ntrain:\n  amp: off\n")
+    assert load_config(path).train.amp == "off"
+    with pytest.raises(FsI2PError, match="expected one of"):
+        apply_overrides(load_config("baseline-cpu-small"), ["train.amp=yes"])  # a boolean word that is no choice

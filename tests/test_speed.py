@@ -103,3 +103,21 @@ def test_bf16_autocast_on_cpu_gives_finite_close_losses(variant):
         assert float(losses[k]) == pytest.approx(plain[k], rel=0.05), k
     with pytest.raises(FsI2PError, match="train.amp"):
         autocast("fp8", torch.device("cpu"))
+
+
+def test_bf16_on_a_cpu_without_native_bf16_warns(monkeypatch, capsys):
+    """Emulated bf16 is an order of magnitude slower: say so, once, instead of silently slowing a run."""
+    from fsi2p.engine import train as train_mod
+
+    monkeypatch.setattr(train_mod, "cpu_has_native_bf16", lambda: False)
+    train_mod._warn_once.cache_clear()
+    for _ in range(2):
+        with train_mod.autocast("bf16", torch.device("cpu")):
+            pass
+    err = capsys.readouterr().err
+    assert err.count("without native bf16") == 1 and "train.amp=off" in err
+    monkeypatch.setattr(train_mod, "cpu_has_native_bf16", lambda: True)
+    train_mod._warn_once.cache_clear()
+    with train_mod.autocast("bf16", torch.device("cpu")):
+        pass
+    assert capsys.readouterr().err == ""

@@ -255,7 +255,24 @@ def autocast(amp: str, device: torch.device) -> contextlib.AbstractContextManage
         return contextlib.nullcontext()
     if amp != "bf16":
         raise FsI2PError(f"train.amp must be 'off' or 'bf16', got {amp!r}")
+    if device.type == "cpu" and not cpu_has_native_bf16():
+        _warn_once("train.amp=bf16 on a CPU without native bf16 (no AVX512-BF16/AMX): convolutions fall back to "
+                   "slow kernels, measured 13x slower per iteration than fp32 on an AVX2 CPU; use train.amp=off")
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN runs bf16 natively on this CPU (AVX512-BF16 or AMX); False where torch cannot tell."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_once(message: str) -> None:
+    print(f"[fsi2p] warning: {message}", file=sys.stderr)
 
 
 def _fp32(outputs: Any) -> Any:

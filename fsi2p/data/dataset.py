@@ -82,12 +82,16 @@ class PairDataset:
     overlap_threshold: keep pairs with ``overlap >= threshold`` (None = all). depth_scale: depth PNG units per metre.
     r2d: ground-truth pixel radius given at ``pixel_reference_width`` (scaled to the image's width; None: as is).
     seed: base of the per-item random stream (seed, epoch, index); :meth:`set_epoch` changes the epoch.
+    zoom: with ``augment``, a random zoom-in before the resize (0 = off): a window whose sides are a fraction
+    u ~ U[1 - zoom, 1] of the view's (aspect kept), at a uniform position, is cropped (K shifted) and resized like the
+    whole view, so surfaces appear up to 1 / (1 - zoom) times larger; the GT correspondences follow the crop.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, image_size: tuple[int, int] | None = None,
                  max_points: int | None = None, augment: bool = False, overlap_threshold: float | None = None,
                  depth_scale: float = 1000.0, seed: int = DEFAULT_SEED, r2d: float = 8.0, r3d: float = 0.0375,
-                 depth_limit: float = 6.0, pixel_reference_width: float | None = REFERENCE_WIDTH) -> None:
+                 depth_limit: float = 6.0, pixel_reference_width: float | None = REFERENCE_WIDTH,
+                 zoom: float = 0.0) -> None:
         self.root = Path(root)
         self.data_dir = self.root / "data"
         self.split = split
@@ -100,6 +104,9 @@ class PairDataset:
         self.image_size = image_size
         self.max_points = max_points
         self.augment = augment
+        if not 0.0 <= zoom < 1.0:
+            raise FsI2PError(f"zoom must be in [0, 1), got {zoom}")
+        self.zoom = float(zoom)
         self.overlap_threshold = overlap_threshold
         self.depth_scale = float(depth_scale)
         self.seed = int(seed)
@@ -156,13 +163,14 @@ class PairDataset:
         T = np.asarray(e["cloud_to_image"], dtype=np.float64)
         if not is_rigid(T, atol=1e-3):
             raise FsI2PError(f"{self.metadata_file}: entry {index} cloud_to_image is not a rigid 4x4 transform")
-        image, depth, K = self._resize(image, depth, K)
-
         cloud = load_cloud_npy(self.data_dir / e["cloud_file"])
         if self.max_points is not None and len(cloud) > self.max_points:
             cloud = cloud[rng.permutation(len(cloud))[: self.max_points]]
         if self.augment:
             cloud, T = augment_pair(cloud, T, rng)
+            if self.zoom > 0:  # drawn last: the draws above are those of a run without zoom
+                image, depth, K = random_zoom_crop(image, depth, K, self.zoom, rng)
+        image, depth, K = self._resize(image, depth, K)
 
         r2d = scaled_radius(self.r2d, pixel_scale(image.shape[1], self.pixel_reference_width))
         pixels, indices = gt_correspondences(depth, cloud, K, T, r2d=r2d, r3d=self.r3d,
@@ -198,6 +206,24 @@ def resize_view(image: np.ndarray, depth: np.ndarray | None, K: np.ndarray, size
         # off by half a pixel. Nearest keeps depth edges from blending foreground and background.
         depth = cv2.resize(depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
     return image, depth, scale_intrinsics(K, new_w / w, new_h / h)
+
+
+def random_zoom_crop(image: np.ndarray, depth: np.ndarray, K: np.ndarray, zoom: float, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crop a random window of side fraction u ~ U[1 - zoom, 1] (aspect kept, integer pixels, uniform position).
+
+    image (H, W, 3), depth (H, W), K (3, 3) -> the window's image, depth and K (principal point shifted by the
+    window's corner; focal lengths unchanged). The later resize to the model's size makes it a zoom-in.
+    """
+    h, w = depth.shape
+    u = 1.0 - zoom * float(rng.random())
+    ch, cw = max(1, int(round(h * u))), max(1, int(round(w * u)))
+    y0 = int(rng.integers(0, h - ch + 1))
+    x0 = int(rng.integers(0, w - cw + 1))
+    K = K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return image[y0:y0 + ch, x0:x0 + cw], depth[y0:y0 + ch, x0:x0 + cw], K
 
 
 def augment_pair(cloud: np.ndarray, T: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ distribution DLAS picked, the image/point coarse-feature MMD and the seconds per
 Each run folder holds ``config.yaml`` and ``metrics.csv`` (the trainer's) and ``EVAL/metrics.json`` (``fsi2p eval
 --out RUN/EVAL``). Runs are grouped into variants by their config alone (interaction on/off, Focus, Sweep, HTS,
 DLAS, fixed depth, layer type, token order), so the folder names are free; the runs of one variant are its seeds.
+Other config differences (learning rate, data, steps) are not told apart: pass the runs of one recipe.
 A variant may appear in several tables (M4 is also "fixed depth 2" and the Mamba row of the substitution table).
 Spread = sample standard deviation over the seeds (n ≥ 2), shown as ``mean ± sd (n)``.
 """

@@ -15,16 +15,14 @@ Spread = sample standard deviation over the seeds (n ≥ 2), shown as ``mean ± 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import statistics
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runs_table import run_row
+from runs_table import missing_evals, parse_run_args, run_row, script_command, write_table
 
 from fsi2p.config import Config, load_config
 
@@ -257,23 +255,12 @@ def markdown(entries: list[dict[str, Any]], command: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", nargs="+", required=True, type=Path)
-    ap.add_argument("--eval", default="eval", help="name of each run's eval folder")
-    ap.add_argument("--steps", type=int, default=None, help="use metrics.csv rows up to this step only")
-    ap.add_argument("--out", required=True, type=Path, help="output path without suffix (.json and .md are written)")
-    args = ap.parse_args(argv)
-    missing = [str(r) for r in args.runs if not (r / args.eval / "metrics.json").is_file()]
-    if missing:
-        print(f"ablation_report: no {args.eval}/metrics.json in {', '.join(missing)}", file=sys.stderr)
+    args = parse_run_args(__doc__.splitlines()[0], argv)
+    if missing_evals("ablation_report", args):
         return 2
     entries = collect(args.runs, args.eval, args.steps)
-    command = "python benchmarks/ablation_report.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps({"command": command, "variants": entries}, indent=1) + "\n")
-    text = markdown(entries, command)
-    args.out.with_suffix(".md").write_text(text)
-    print(text)
+    command = script_command("ablation_report.py", argv)
+    write_table(args.out, {"command": command, "variants": entries}, markdown(entries, command))
     return 0
 
 

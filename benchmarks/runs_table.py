@@ -75,20 +75,44 @@ def markdown(rows: list[dict[str, Any]], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parse_run_args(description: str, argv: list[str] | None) -> argparse.Namespace:
+    """The run-report scripts' shared arguments: --runs, --eval, --steps, --out."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--runs", nargs="+", required=True, type=Path)
     ap.add_argument("--eval", default="eval", help="name of each run's eval folder")
     ap.add_argument("--steps", type=int, default=None, help="use metrics.csv rows up to this step only")
     ap.add_argument("--out", required=True, type=Path, help="output path without suffix (.json and .md are written)")
-    args = ap.parse_args(argv)
-    rows = [run_row(r, args.eval, args.steps) for r in args.runs]
-    command = "python benchmarks/runs_table.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps({"command": command, "rows": rows}, indent=1) + "\n")
-    text = markdown(rows, command)
-    args.out.with_suffix(".md").write_text(text)
+    return ap.parse_args(argv)
+
+
+def missing_evals(prog: str, args: argparse.Namespace) -> bool:
+    """True (after a one-line message on stderr) when a run lacks ``EVAL/metrics.json``."""
+    missing = [str(r) for r in args.runs if not (r / args.eval / "metrics.json").is_file()]
+    if missing:
+        print(f"{prog}: no {args.eval}/metrics.json in {', '.join(missing)}", file=sys.stderr)
+    return bool(missing)
+
+
+def script_command(script: str, argv: list[str] | None) -> str:
+    """The command line as the report prints it (relative script path, the given arguments)."""
+    return f"python benchmarks/{script} " + " ".join(argv if argv is not None else sys.argv[1:])
+
+
+def write_table(out: Path, payload: dict[str, Any], text: str) -> None:
+    """OUT.json (``payload``) and OUT.md (``text``), and the Markdown on stdout."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(payload, indent=1) + "\n")
+    out.with_suffix(".md").write_text(text)
     print(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_run_args(__doc__.splitlines()[0], argv)
+    if missing_evals("runs_table", args):
+        return 2
+    rows = [run_row(r, args.eval, args.steps) for r in args.runs]
+    command = script_command("runs_table.py", argv)
+    write_table(args.out, {"command": command, "rows": rows}, markdown(rows, command))
     return 0
 
 

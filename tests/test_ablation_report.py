@@ -86,3 +86,15 @@ def test_missing_eval_is_a_one_line_error(tmp_path: Path, capsys: pytest.Capture
     assert report.main(["--runs", str(run), "--eval", "eval-9", "--out", str(tmp_path / "t")]) == 2
     assert "no eval-9/metrics.json" in capsys.readouterr().err
     assert not (tmp_path / "t.md").exists()
+
+
+def test_runs_table_shares_the_report_scaffolding(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    table = load_benchmark("runs_table")
+    runs = [make_run(tmp_path, "m1-s0", "ablation-m1", 0, 0.20, 1.0)]
+    out = tmp_path / "rows"
+    assert table.main(["--runs", *map(str, runs), "--eval", "eval", "--out", str(out)]) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert rows[0]["run"] == "m1-s0" and rows[0]["test_rr"] == pytest.approx(0.2)
+    assert "| m1-s0 | ablation-m1 | 40 | 1.00 |" in out.with_suffix(".md").read_text()
+    assert table.main(["--runs", str(runs[0]), "--eval", "eval-9", "--out", str(tmp_path / "t")]) == 2
+    assert "runs_table: no eval-9/metrics.json" in capsys.readouterr().err

@@ -147,6 +147,9 @@ class FineLossConfig(CircleLossConfig):
     negative_radius_3d: float = 0.1
     negative_radius_2d: float = 12.0  # pixels at data.pixel_reference_width
     max_samples: int = 256  # GT correspondences sampled per pair
+    # > 1 (ours): draw max_samples // cluster_size seeds, each with its cluster_size nearest GT correspondences (in
+    # pixels), so the loss sees near misses; 1 = the reference's uniform draw
+    cluster_size: int = 1
 
 
 @dataclass
@@ -718,6 +721,11 @@ def validate_config(cfg: Config) -> None:
     positive("train.checkpoint_every", t.checkpoint_every, allow_none=True)
     if t.weight_decay < 0:
         raise FsI2PError(f"train.weight_decay must be >= 0, got {t.weight_decay}")
+    fl = m.loss.fine
+    positive("model.loss.fine.max_samples", fl.max_samples)
+    if not 1 <= fl.cluster_size <= fl.max_samples:
+        raise FsI2PError(f"model.loss.fine.cluster_size must be in 1..model.loss.fine.max_samples "
+                         f"({fl.max_samples}), got {fl.cluster_size}")
     positive("eval.pnp_iterations", cfg.eval.pnp_iterations)
     positive("eval.reprojection_error", cfg.eval.reprojection_error)
     positive("eval.repeats", cfg.eval.repeats)

@@ -91,6 +91,8 @@ def test_unknown_override_key_names_it_and_close_matches(override, words):
     ("train.grad_accumulation=0", ["train.grad_accumulation", "> 0"]),
     ("data.neighbor_limits=[1,2]", ["data.neighbor_limits", "4 values"]),
     ("model.backbone.image_in_channels=3", ["image_in_channels", "grayscale"]),
+    ("model.loss.fine.cluster_size=0", ["model.loss.fine.cluster_size", "1..model.loss.fine.max_samples"]),
+    ("model.loss.fine.cluster_size=257", ["model.loss.fine.cluster_size", "(256)"]),
     ("train.lr", ["key.sub=value"]),
 ])
 def test_bad_override_values_raise_naming_the_key(override, words):

@@ -78,6 +78,7 @@ model:
       negative_radius_3d: 0.1
       negative_radius_2d: 12.0  # pixels at data.pixel_reference_width
       max_samples: 256
+      cluster_size: 1           # > 1 (ours): max_samples/cluster_size seeds, each with its nearest GT corrs (local negatives)
     reference_overlap_bug: false   # true = negatives read min_overlap, as the reference code does
   interaction:              # FS-I2P Focus-Sweep interaction; off = the 2D3D-MATR baseline
     enabled: false

@@ -150,6 +150,30 @@ def _pairwise_norm(x: Tensor, y: Tensor) -> Tensor:
     return torch.linalg.norm(x[:, None, :] - y[None, :, :], dim=-1)
 
 
+def sample_correspondences(corr_pixels: Tensor, max_samples: int, cluster_size: int = 1,
+                           generator: torch.Generator | None = None) -> Tensor | None:
+    """Indices of the GT correspondences the fine loss uses, or None to use all of them (C <= max_samples).
+
+    corr_pixels: (C, 2) (u, v). cluster_size k = 1: ``randperm(C)[:max_samples]`` (the reference's draw). k > 1:
+    ``S = max_samples // k`` seeds from the same ``randperm``; each seed brings its k nearest correspondences in
+    pixel distance (itself included, ties broken by index); returns the sorted union (<= max_samples indices).
+    The draw uses ``generator`` (its device) or the global CPU RNG, once either way.
+    """
+    num = corr_pixels.shape[0]
+    if num <= max_samples:
+        return None
+    gen_dev = generator.device if generator is not None else torch.device("cpu")
+    k = max(1, min(int(cluster_size), max_samples))
+    seeds = torch.randperm(num, generator=generator, device=gen_dev)[: max_samples // k].to(corr_pixels.device)
+    if k == 1:
+        return seeds
+    pix = corr_pixels.to(torch.float32)
+    d2 = ((pix[seeds, None, :] - pix[None, :, :]) ** 2).sum(-1)  # (S, C)
+    # stable ties: sort by (distance, index) so the seed itself (distance 0) and then lower indices come first
+    order = torch.sort(d2, dim=1, stable=True).indices[:, :k]
+    return torch.unique(order.flatten())
+
+
 def fine_loss(
     img_feats_f: Tensor,
     pcd_feats_f: Tensor,
@@ -162,6 +186,7 @@ def fine_loss(
     max_samples: int = 256,
     generator: torch.Generator | None = None,
     *,
+    cluster_size: int = 1,
     pos_radius_3d: float = 0.0375,
     neg_radius_3d: float = 0.1,
     pos_radius_2d: float = 8.0,
@@ -175,7 +200,10 @@ def fine_loss(
     """Fine circle loss on sampled GT pixel-point correspondences (as in 2D3D-MATR), and the feature-match recall.
 
     1. If there are more than ``max_samples`` GT correspondences, keep ``randperm(C, generator)[:max_samples]``
-       (without replacement; the generator's device is used for the draw).
+       (without replacement; the generator's device is used for the draw). With ``cluster_size`` k > 1 (ours, off
+       in the reference): :func:`sample_correspondences` keeps ``max_samples // k`` random seeds and, around each,
+       its k nearest GT correspondences in pixels, so every row meets the near misses that fine matching's
+       patch-local competition (and IR at 5 cm) punishes; k = 1 is the reference's draw, bit for bit.
     2. Rows: the sampled pixels (3D from ``img_points``, 2D the integer (u, v)); columns: their points (camera-frame
        3D, float GT projection).
     3. ``P = (d3 < 0.0375) & (d2 < 8)``, ``Q = (d3 > 0.1) | (d2 > 12)`` (exact distances).
@@ -202,11 +230,9 @@ def fine_loss(
     img_points = img_points.reshape(-1, 3)
     dev = img_feats_f.device
 
-    num = corr_indices.shape[0]
-    if num > max_samples:
-        gen_dev = generator.device if generator is not None else torch.device("cpu")
-        sel = torch.randperm(num, generator=generator, device=gen_dev)[:max_samples].to(dev)
-        corr_pixels, corr_indices = corr_pixels[sel], corr_indices[sel]
+    sel = sample_correspondences(corr_pixels, max_samples, cluster_size, generator)
+    if sel is not None:
+        corr_pixels, corr_indices = corr_pixels[sel.to(dev)], corr_indices[sel.to(dev)]
 
     corr_pixels = corr_pixels.long()
     flat = corr_pixels[:, 1] * image_width + corr_pixels[:, 0]  # v * W + u
@@ -282,7 +308,8 @@ class FineLoss:
                  ) -> tuple[Tensor, Tensor]:
         c = self.cfg
         return fine_loss(img_feats_f, pcd_feats_f, corr_pixels, corr_indices, img_points, pcd_points_cam, pcd_pixels,
-                         max_samples=c.max_samples, pos_radius_3d=c.positive_radius_3d,
+                         max_samples=c.max_samples, cluster_size=c.cluster_size,
+                         pos_radius_3d=c.positive_radius_3d,
                          neg_radius_3d=c.negative_radius_3d,
                          pos_radius_2d=scaled_radius(c.positive_radius_2d, pixel_scale),
                          neg_radius_2d=scaled_radius(c.negative_radius_2d, pixel_scale), **circle_options(c))

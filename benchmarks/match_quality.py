@@ -15,7 +15,11 @@ Also per evaluation: the matches' reprojection residuals (median, share under 3 
 offset (u, v) over all matches: a convention error shows as an offset), whether the match score ranks good matches
 first (the 5-cm inlier ratio of the top 10 / 25 / 50 % by score), and with ``--raw`` (the synthetic raw folder an
 evaluation's data was prepared from) the inlier ratio per texture family of the surface under the matched pixel
-(re-rendered without noise from the scene seeds).
+(re-rendered without noise from the scene seeds). With ``--oracle``, what an outlier-free matcher would register:
+PnP-RANSAC with the evaluation's own settings and seeds, once on all matches (reproduces the report) and once on the
+matches that pass the protocol's 5-cm IR test only, scored by the RMSE cloud's moments that ``fsi2p eval`` keeps per
+pair (``cloud_mean``, ``cloud_second_moment``). If the oracle RR is low too, the matches are imprecise, not wrong:
+the fine level's localisation, not the outliers, bounds RR.
 Writes JSON + Markdown (``--out`` stem; ``--per-pair`` adds every pair's counts to the JSON).
 """
 
@@ -30,9 +34,11 @@ from typing import Any
 
 import numpy as np
 
+from fsi2p.engine.inference import solve_correspondences
 from fsi2p.geometry import se3
 from fsi2p.geometry.camera import project
-from fsi2p.geometry.metrics import inlier_mask
+from fsi2p.geometry.metrics import inlier_mask, rmse_from_moments
+from fsi2p.records import Correspondences
 
 RESIDUAL_PX = (3.0, 5.0, 8.0)
 TOP_FRACTIONS = (0.1, 0.25, 0.5)
@@ -147,6 +153,37 @@ def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: in
                 "ir": s[1] / s[0] if s[0] else float("nan")} for k, s in sorted(stats.items())}
 
 
+def oracle_summary(files: list[Path], settings: dict[str, Any]) -> dict[str, Any]:
+    """RR (mean over pairs and the eval's seeds) of PnP on all matches vs on the 5-cm inliers only."""
+    pnp, data = settings["pnp"], settings["data"]
+    ref_width = data.get("pixel_reference_width")
+    threshold = pnp["reprojection_error_px"] * (data["image_size"][1] / ref_width if ref_width else 1.0)
+    rr_max = settings["thresholds"]["rr_rmse_m"]
+    seeds = [int(s) for s in settings.get("seeds") or [pnp["seed"]]]
+    rr: dict[str, list[float]] = {"all": [], "inliers_only": []}
+    for f in files:
+        d = np.load(f)
+        if "cloud_mean" not in d.files:
+            raise SystemExit(f"error: {f}: no cloud moments (evaluate again with this fsi2p version for --oracle)")
+        keep = {"all": np.ones(len(d["corr_points"]), bool), "inliers_only": protocol_inliers(d)}
+        for name, mask in keep.items():
+            if mask.sum() < 4:
+                rr[name].append(0.0)
+                continue
+            corr = Correspondences(pixels=d["corr_pixels"][mask].astype(np.float64),
+                                   points=d["corr_points"][mask].astype(np.float64),
+                                   scores=d["corr_scores"][mask].astype(np.float64))
+            ok = []
+            for seed in seeds:
+                reg = solve_correspondences(corr, d["K"], pnp_backend=pnp["backend"], iterations=pnp["max_iterations"],
+                                            reprojection_error=threshold, confidence=pnp["confidence"], seed=seed)
+                ok.append(reg.success and rmse_from_moments(reg.transform, d["T_gt"], d["cloud_mean"],
+                                                            d["cloud_second_moment"]) < rr_max)
+            rr[name].append(float(np.mean(ok)))
+    return {"backend": pnp["backend"], "threshold_px": threshold, "seeds": seeds,
+            "rr_all": float(np.mean(rr["all"])), "rr_inliers_only": float(np.mean(rr["inliers_only"]))}
+
+
 def summarise(rows: list[dict[str, Any]], min_right: int) -> dict[str, Any]:
     many = [r for r in rows if r["right"] >= min_right]
     frac = [r["inliers_right"] / r["inliers"] for r in many if r["inliers"]]
@@ -167,15 +204,18 @@ def summarise(rows: list[dict[str, Any]], min_right: int) -> dict[str, Any]:
     }
 
 
-def analyse(eval_dir: Path, px: float, min_right: int, raw: Path | None = None) -> dict[str, Any]:
+def analyse(eval_dir: Path, px: float, min_right: int, raw: Path | None = None, oracle: bool = False
+            ) -> dict[str, Any]:
     files = sorted((eval_dir / "pairs").glob("*/*.npz"))
     if not files:
         raise SystemExit(f"error: {eval_dir}: no pairs/<scene>/*.npz (run fsi2p eval --out {eval_dir} first)")
     rows = [pair_row(f, px) for f in files]
     out = {"eval": str(eval_dir), "summary": summarise(rows, min_right), "residuals": residual_summary(files),
            "pairs": rows}
+    settings = json.loads((eval_dir / "metrics.json").read_text())["settings"] if raw or oracle else {}
+    if oracle:
+        out["oracle"] = oracle_summary(files, settings)
     if raw is not None:
-        settings = json.loads((eval_dir / "metrics.json").read_text())["settings"]
         out["families"] = family_summary(files, raw, Path(settings["data"]["root"]),
                                          int(settings["data"]["image_size"][1]))
     return out
@@ -209,6 +249,15 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
         lines.append(f"| {r['eval']} | {q['matches']} | {q['median_px']:.2f} | "
                      + " | ".join(f"{q['share_under_px'][f'{t:g}']:.3f}" for t in RESIDUAL_PX) + f" | {offsets} | "
                      + " | ".join(f"{q['ir_of_top_by_score'][f'{f:g}']:.3f}" for f in (*TOP_FRACTIONS, 1.0)) + " |")
+    orc = [r for r in results if "oracle" in r]
+    if orc:
+        lines += ["", "RR (mean over pairs and the evaluation's RANSAC seeds, its own PnP settings) on all matches and "
+                  "on the matches within the protocol's 5 cm only (`--oracle`):", "",
+                  "| eval | PnP | threshold px | RR all matches (%) | RR 5-cm inliers only (%) |", "|---|---|---|---|---|"]
+        for r in orc:
+            o = r["oracle"]
+            lines.append(f"| {r['eval']} | {o['backend']} ×{len(o['seeds'])} | {o['threshold_px']:.2f} | "
+                         f"{o['rr_all'] * 100:.1f} | {o['rr_inliers_only'] * 100:.1f} |")
     fam = [r for r in results if "families" in r]
     if fam:
         lines += ["", "By texture family of the surface under the matched pixel (synthetic scenes, `--raw`):", "",
@@ -229,8 +278,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-pair", action="store_true", help="also write every pair's counts into the JSON")
     ap.add_argument("--raw", type=Path, default=None,
                     help="synthetic raw folder the evaluated data was prepared from: adds the per-texture-family table")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also PnP on the 5-cm inliers only (needs evaluations written with the cloud moments)")
     args = ap.parse_args(argv)
-    results = [analyse(e, args.px, args.min_right, args.raw) for e in args.evals]
+    results = [analyse(e, args.px, args.min_right, args.raw, args.oracle) for e in args.evals]
     if not args.per_pair:
         results = [{k: v for k, v in r.items() if k != "pairs"} for r in results]
     command = "python benchmarks/match_quality.py " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -24,6 +24,7 @@ from fsi2p.engine.evaluate import (camera_points_at, camera_points_at_ref, coars
                                    median_valid_depth)
 from fsi2p.engine.inference import register_batch, select_correspondences, solve_correspondences
 from fsi2p.errors import FsI2PError
+from fsi2p.geometry.metrics import rmse_from_moments
 from fsi2p.records import Correspondences
 
 LIMITS = [24, 24, 24, 24]
@@ -286,6 +287,10 @@ def test_eval_gt_correspondences_register_every_pair(toy, tmp_path) -> None:
         assert z["corr_pixels"].shape == (len(pair.corr_indices), 2) and z["inliers"].dtype == bool
         assert z["T_est_repeats"].shape == (2, 4, 4)
         assert json.loads(str(z["metrics"]))["rr"] == 1.0
+        # the RMSE cloud's moments score the stored estimate exactly as the report did
+        m = json.loads(str(z["metrics"]))
+        assert rmse_from_moments(z["T_est"], z["T_gt"], z["cloud_mean"], z["cloud_second_moment"]) == \
+            pytest.approx(m["rmse"], rel=1e-6, abs=1e-9)
     assert not list(tmp_path.glob(".*"))  # no staging folder left behind
 
 

@@ -116,3 +116,36 @@ def test_reference_frames_re_render_the_prepared_images(tmp_path):
     assert both.mean() > 0.5 and np.median(np.abs(stored[both] - depth[both])) < 0.01
     other = frames.render(name, f"{seq.split('-')[1]}-{1 - int(image_id.split('-')[1]):03d}").depth_true
     assert np.median(np.abs(stored[both] - other[both])) > 0.01  # the other fragment's frame differs
+
+
+def test_oracle_registers_on_true_inliers_what_all_matches_do_not(tmp_path):
+    """30 exact matches under the GT pose and 60 that agree on a pose 40 cm off: RANSAC on all of them takes the
+    wrong pose (RR 0); on the 5-cm inliers only it finds the GT pose (RR 1), scored from the cloud moments."""
+    from fsi2p.geometry.metrics import cloud_moments
+
+    mq = load_benchmark("match_quality")
+    rng = np.random.default_rng(0)
+    K = np.array([[234.0, 0, 127.5], [0, 234.0, 95.5], [0, 0, 1]])
+    T_gt, T_bad = np.eye(4), np.eye(4)
+    T_bad[:3, 3] = [0.4, 0.0, 0.0]
+    pts = rng.uniform([-1.0, -0.7, 2.0], [1.0, 0.7, 3.0], (90, 3))
+    pose = [T_gt] * 30 + [T_bad] * 60
+    cam = np.stack([T[:3, :3] @ p + T[:3, 3] for T, p in zip(pose, pts)])
+    pix = (cam @ K.T)[:, :2] / cam[:, 2:]
+    ev = tmp_path / "eval"
+    (ev / "pairs" / "s1").mkdir(parents=True)
+    mean, second = cloud_moments(pts)
+    np.savez(ev / "pairs" / "s1" / "a.npz", corr_points=pts, corr_pixels=pix, corr_scores=np.ones(90), K=K,
+             T_gt=T_gt, T_est=T_bad, inliers=np.ones(90, bool), camera_points=cam,
+             metrics=np.array(json.dumps({"ir": 1 / 3, "rmse": 0.4, "rr": False})),
+             cloud_mean=mean, cloud_second_moment=second)
+    settings = {"pnp": {"backend": "opencv", "max_iterations": 2000, "reprojection_error_px": 8.0,
+                        "confidence": 0.99, "seed": 0}, "seeds": [0, 1], "thresholds": {"rr_rmse_m": 0.1},
+                "data": {"image_size": [192, 256], "pixel_reference_width": 640.0}}
+    (ev / "metrics.json").write_text(json.dumps({"settings": settings}))
+    o = mq.analyse(ev, px=8.0, min_right=1, oracle=True)["oracle"]
+    assert o["threshold_px"] == 8.0 * 256 / 640 and o["seeds"] == [0, 1]
+    assert o["rr_all"] == 0.0 and o["rr_inliers_only"] == 1.0
+    out = tmp_path / "res" / "mq"
+    assert mq.main(["--evals", str(ev), "--out", str(out), "--oracle"]) == 0
+    assert "| 0.0 | 100.0 |" in out.with_suffix(".md").read_text()

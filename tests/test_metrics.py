@@ -65,6 +65,10 @@ def test_rmse_matches_plain_formula():
         pts = rng.normal(size=(500, 3))
         plain = np.sqrt(np.mean(np.sum((se3.apply(T_gt, pts) - se3.apply(T_est, pts)) ** 2, axis=1)))
         assert metrics.registration_rmse(T_est, T_gt, pts) == pytest.approx(plain, rel=1e-10)
+        # the same from the cloud's moments alone (what an evaluation's pair file keeps)
+        mean, second = metrics.cloud_moments(pts + [2.0, -1.0, 3.0])
+        plain = metrics.registration_rmse(T_est, T_gt, pts + [2.0, -1.0, 3.0])
+        assert metrics.rmse_from_moments(T_est, T_gt, mean, second) == pytest.approx(plain, rel=1e-9)
 
 
 def test_inlier_ratio_counts_depthless_pixels_as_outliers():

@@ -28,7 +28,8 @@
 
       OUT/metrics.json  OUT/metrics.md     scene-balanced Table-1 summary of seed S (+ repeats, PIR, timings, pairs)
       OUT/pairs/<scene>/<image_id>_<cloud_id>.npz   corr_pixels, corr_points, corr_scores, camera_points, inliers,
-                                                    T_est, T_gt, K, metrics (JSON), ... for visualisation
+                                                    T_est, T_gt, K, metrics (JSON), cloud_mean and
+                                                    cloud_second_moment (the RMSE cloud's moments), ...
 
 Same inputs and seed give the same metrics.json apart from ``summary.timings``.
 """
@@ -368,6 +369,8 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
                                        median_depth=mdpt, ir_threshold=e.inlier_radius,
                                        rr_threshold=e.rmse_threshold))
     kept = {k: np.asarray(outputs[k]) for k in KEPT_OUTPUTS if outputs.get(k) is not None}
+    # the RMSE cloud's moments let a later tool score any other estimate of this pair exactly (match_quality --oracle)
+    kept["cloud_mean"], kept["cloud_second_moment"] = M.cloud_moments(eval_points)
     depths = outputs.get("level_depths")
     mmd_value = outputs.get(MMD_OUTPUT)
     return PairOutcome(scene=scene, image_id=str(batch.meta.get("image_id", "")),

@@ -51,6 +51,25 @@ def registration_rmse(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -
     return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
 
 
+def cloud_moments(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (3,), second moment E[p p^T] (3, 3)) of an (N, 3) evaluation cloud: all :func:`rmse_from_moments` needs,
+    so an evaluation's per-pair file can score any later estimate without the cloud."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if points.shape[0] == 0:
+        raise FsI2PError("cloud_moments needs a non-empty evaluation cloud")
+    return points.mean(axis=0), points.T @ points / points.shape[0]
+
+
+def rmse_from_moments(T_est: np.ndarray, T_gt: np.ndarray, mean: np.ndarray, second: np.ndarray) -> float:
+    """:func:`registration_rmse` from the cloud's moments: with A = R_gt - R_est, b = t_gt - t_est,
+    E||A p + b||^2 = tr(A E[p p^T] A^T) + 2 b^T A E[p] + ||b||^2."""
+    T_est = np.asarray(T_est, dtype=np.float64)
+    T_gt = np.asarray(T_gt, dtype=np.float64)
+    A, b = T_gt[:3, :3] - T_est[:3, :3], T_gt[:3, 3] - T_est[:3, 3]
+    ms = np.trace(A @ np.asarray(second, dtype=np.float64) @ A.T) + 2.0 * b @ A @ np.asarray(mean, np.float64) + b @ b
+    return float(np.sqrt(max(ms, 0.0)))
+
+
 def inlier_mask(cloud_points: np.ndarray, camera_points: np.ndarray, T_gt: np.ndarray,
                 threshold: float = IR_THRESHOLD) -> np.ndarray:
     """(M,) bool: ||T_gt p - q|| < threshold for each match.

@@ -212,12 +212,18 @@ def test_fine_loss_matches_direct_formula_and_recall():
     assert a.grad.abs().sum() > 0 and b.grad.abs().sum() > 0
 
 
-def test_fine_loss_sampling_uses_generator_without_replacement():
+def _sampled_scene():
+    """A 60-correspondence fine scene with random unit features (seed 5): the sampling tests' input."""
     img_points, pts, pix, cpix, cidx = _fine_scene(2, n=60)
     h, w = img_points.shape[:2]
     g = torch.Generator().manual_seed(5)
     img_f = F.normalize(torch.randn(h * w, 8, generator=g, dtype=torch.float64), dim=1)
     pcd_f = F.normalize(torch.randn(60, 8, generator=g, dtype=torch.float64), dim=1)
+    return img_points, pts, pix, cpix, cidx, img_f, pcd_f
+
+
+def test_fine_loss_sampling_uses_generator_without_replacement():
+    img_points, pts, pix, cpix, cidx, img_f, pcd_f = _sampled_scene()
     got, _ = L.fine_loss(img_f, pcd_f, cpix, cidx, img_points, pts, pix, max_samples=25,
                          generator=torch.Generator().manual_seed(9))
     sel = torch.randperm(60, generator=torch.Generator().manual_seed(9))[:25]
@@ -274,11 +280,7 @@ def test_clustered_sampling_gives_rows_near_negatives():
 
 
 def test_fine_loss_clusters_change_the_rows_but_k1_keeps_the_loss():
-    img_points, pts, pix, cpix, cidx = _fine_scene(2, n=60)
-    h, w = img_points.shape[:2]
-    g = torch.Generator().manual_seed(5)
-    img_f = F.normalize(torch.randn(h * w, 8, generator=g, dtype=torch.float64), dim=1)
-    pcd_f = F.normalize(torch.randn(60, 8, generator=g, dtype=torch.float64), dim=1)
+    img_points, pts, pix, cpix, cidx, img_f, pcd_f = _sampled_scene()
 
     def loss(k: int) -> float:
         return L.fine_loss(img_f, pcd_f, cpix, cidx, img_points, pts, pix, max_samples=24, cluster_size=k,

@@ -24,7 +24,7 @@ from torch import nn
 from fsi2p.config import Config, apply_overrides
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine.logging import read_metrics
-from fsi2p.engine.train import (DataSource, ResumableSampler, SeededDataset, main, seed_everything,
+from fsi2p.engine.train import (DataSource, ResumableSampler, SeededDataset, fork_run, main, seed_everything,
                                 train)
 from fsi2p.errors import FsI2PError
 from fsi2p.records import Batch
@@ -459,3 +459,59 @@ if __name__ == "__main__":
         raise SystemExit(_ddp_worker(rest[0]))
     raise SystemExit(f"unknown mode {mode}")
 
+
+
+def test_fork_continues_the_source_state_under_a_changed_config(tmp_path):
+    """A fork of step 3 with the same config continues exactly as the source's own resume; with train.lr changed it
+    goes on from the same step and state with the new lr. The source checkpoint is left as it was."""
+    src = tmp_path / "src"
+    train(toy_config(**{"train.max_iterations": 3}), src, data=toy_source(), model_builder=tiny_model)
+    last = src / "checkpoints" / "last"
+    before = {p.name: p.read_bytes() for p in last.iterdir()}
+    train(toy_config(**{"train.max_iterations": 6}), src, resume=True, data=toy_source(), model_builder=tiny_model)
+    src_rows = train_rows(src)[3:]
+    # the source's step-3 state, kept aside before it moved on, is the fork's starting point
+    (tmp_path / "snap").mkdir()
+    for name, data in before.items():
+        (tmp_path / "snap" / name).write_bytes(data)
+
+    same = tmp_path / "same"
+    cfg = toy_config(**{"train.max_iterations": 6})
+    fork_run(tmp_path / "snap", same, cfg, tiny_model)
+    train(cfg, same, resume=True, data=toy_source(), model_builder=tiny_model)
+    assert [(r["step"], r["loss"], r["lr"]) for r in train_rows(same)] == \
+        [(r["step"], r["loss"], r["lr"]) for r in src_rows]
+
+    other = tmp_path / "other"
+    cfg = toy_config(**{"train.max_iterations": 6, "train.lr": 5e-3})
+    fork_run(tmp_path / "snap", other, cfg, tiny_model)
+    assert ckpt.read_config(other / "checkpoints" / "last").train.lr == 5e-3
+    assert ckpt.read_state(other / "checkpoints" / "last")["config"]["train"]["lr"] == 5e-3
+    train(cfg, other, resume=True, data=toy_source(), model_builder=tiny_model)
+    rows = train_rows(other)
+    assert [r["step"] for r in rows] == [4, 5, 6] and rows[0]["lr"] == 5e-3
+    assert rows[0]["loss"] == src_rows[0]["loss"]  # the first step's loss is computed before the new lr acts
+    assert rows[1]["loss"] != src_rows[1]["loss"]
+    assert {p.name: p.read_bytes() for p in (tmp_path / "snap").iterdir()} == before  # source untouched
+
+
+def test_fork_errors_leave_nothing_behind(tmp_path, capsys):
+    src = tmp_path / "src"
+    train(toy_config(**{"train.max_iterations": 2}), src, data=toy_source(), model_builder=tiny_model)
+    out = tmp_path / "fork"
+    # an architecture change: the source weights do not fit -> refused before anything is written
+    with pytest.raises(FsI2PError):
+        fork_run(src, out, toy_config(**{"model.transformer.d_model": 8, "model.transformer.heads": 1}), tiny_model)
+    assert not out.exists() or not any(out.rglob("*"))
+    # weights only (an exported file) is not a training state
+    ckpt.save_weights(tmp_path / "w.safetensors", tiny_model(toy_config().model), toy_config())
+    (tmp_path / "wdir").mkdir()
+    (tmp_path / "w.safetensors").rename(tmp_path / "wdir" / "model.safetensors")
+    with pytest.raises(FsI2PError, match="init_checkpoint"):
+        ckpt.fork_checkpoint(tmp_path / "wdir", out / "checkpoints" / "last", toy_config())
+    # the CLI: a fork into a run folder that holds a run, and --fork with --resume, are one-line errors
+    capsys.readouterr()
+    for extra in (["--out", str(src)], ["--out", str(out), "--resume"]):
+        assert main(["--fork", str(src), *extra, *base_overrides()]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and ("--fork" in err or "already holds" in err)

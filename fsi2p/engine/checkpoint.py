@@ -345,6 +345,38 @@ def find_last_checkpoint(run_dir: str | os.PathLike) -> Path | None:
         return None
 
 
+def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config) -> Path:
+    """Copy the full checkpoint folder ``src`` to ``dst`` with ``cfg`` as its stored config (weights metadata and
+    state.json); everything else (weights, optimizer, RNG, position in the data) stays ``src``'s, so a run resumed
+    from ``dst`` sees exactly what ``src``'s own continuation sees, under the changed config. Atomic: ``dst``
+    appears complete or not at all; ``src`` is never modified (the rewritten files are new files, not links).
+    """
+    src = resolve_checkpoint(src)
+    if not (src / STATE_FILE).is_file():
+        raise FsI2PError(f"{src}: not a full training checkpoint (no {STATE_FILE}); to start from weights only, set "
+                         f"train.init_checkpoint")
+    dst = Path(dst)
+    state = read_state(src)
+    weights, _ = load_weights(src)
+    meta = read_metadata(src)
+    tmp = dst.with_name(f".tmp-{dst.name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        copy_directory(src, tmp)
+        for name in (MODEL_FILE, STATE_FILE):
+            (tmp / name).unlink()  # break the hard links before writing the new versions
+        keep = {k: v for k, v in meta.items() if k not in ("format", "fsi2p.version", CONFIG_KEY)}
+        save_weights(tmp / MODEL_FILE, weights, cfg, extra=keep)
+        state["progress"] = _jsonable(state["progress"], "progress")
+        state["config"] = config_to_dict(cfg)
+        write_bytes(tmp / STATE_FILE, json.dumps(state, indent=1).encode(), fsync=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return commit_directory(tmp, dst)
+
+
 def read_state(directory: str | os.PathLike) -> dict[str, Any]:
     """state.json of a checkpoint folder (progress, optimizer JSON part, scheduler, config dict)."""
     d = resolve_checkpoint(directory)

@@ -769,6 +769,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder: config.yaml, metrics.csv, curves.png, checkpoints/")
     parser.add_argument("--resume", action="store_true",
                         help="continue from OUT/checkpoints/last exactly where it stopped (starts fresh if none)")
+    parser.add_argument("--fork", default=None, metavar="CKPT",
+                        help="start OUT as an exact continuation of the full checkpoint CKPT (a checkpoint or run "
+                             "folder: weights, Adam state, RNG, data position) under CKPT's config plus the given "
+                             "overrides: a side-by-side variant of a run from the same state")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="stop after N optimizer steps in total (sets train.max_iterations)")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
@@ -815,7 +819,15 @@ def build_config(args: argparse.Namespace) -> Config:
     """Config from --config (or the run's saved config on --resume) + overrides + --data/--format/--max-iterations."""
     out = Path(args.out)
     cfg: Config | None = None
-    if args.resume:
+    if getattr(args, "fork", None):
+        if args.resume:
+            raise FsI2PError("--fork starts a new run from another run's checkpoint; it does not go with --resume")
+        if ckpt.find_last_checkpoint(out) is not None:
+            raise FsI2PError(f"{out}: already holds a run (checkpoints/last); --fork needs a new run folder")
+        if args.config:
+            sys.stderr.write(f"[fsi2p train] --fork: using the config stored in {args.fork}; --config ignored\n")
+        cfg = ckpt.read_config(_fork_source(args.fork))
+    elif args.resume:
         last = ckpt.find_last_checkpoint(out)
         if last is not None:
             cfg = ckpt.read_config(last)
@@ -835,11 +847,31 @@ def build_config(args: argparse.Namespace) -> Config:
     return apply_overrides(cfg, extra)
 
 
+def _fork_source(path: str | os.PathLike) -> Path:
+    """--fork CKPT: a checkpoint folder, or a run folder (its checkpoints/last)."""
+    last = ckpt.find_last_checkpoint(path)
+    return last if last is not None else ckpt.resolve_checkpoint(path)
+
+
+def fork_run(src: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config,
+             model_builder: Callable[[Any], nn.Module] | None = None) -> Path:
+    """Write ``run_dir/checkpoints/last`` as ``src`` under ``cfg``, after checking that ``cfg``'s model takes
+    ``src``'s weights (so a config that changes the architecture fails here, before anything is written)."""
+    source = _fork_source(src)
+    weights, _ = ckpt.load_weights(source)
+    ckpt.load_model_state((model_builder or default_model_builder)(cfg.model), weights, str(source))
+    return ckpt.fork_checkpoint(source, Path(run_dir) / "checkpoints" / "last", cfg)
+
+
 def run(args: argparse.Namespace, *, data: DataSource | None = None,
         model_builder: Callable[[Any], nn.Module] | None = None,
         step_callbacks: list[Callable[[int], None]] | None = None) -> int:
     cfg = build_config(args)
-    train(cfg, args.out, resume=args.resume, data=data, model_builder=model_builder, step_callbacks=step_callbacks)
+    resume = args.resume
+    if getattr(args, "fork", None):
+        fork_run(args.fork, args.out, cfg, model_builder)
+        resume = True
+    train(cfg, args.out, resume=resume, data=data, model_builder=model_builder, step_callbacks=step_callbacks)
     return 0
 
 

@@ -1,4 +1,4 @@
-# 2D3D-MATR reference numbers (docs: /work/shared/docs/2d3dmatr-reference.md; section numbers below).
+# 2D3D-MATR reference numbers (the reading of its code in shared/docs/2d3dmatr-reference.md; section numbers below).
 # Named configs start with `inherit: base` and change only what differs. Any key can be overridden on the CLI:
 #   fsi2p train --config base --data DIR --out RUN train.lr=3e-4 data.image_size=[240,320]
 name: base

@@ -36,7 +36,7 @@ import numpy as np
 
 from fsi2p.engine.inference import solve_correspondences
 from fsi2p.geometry import se3
-from fsi2p.geometry.camera import project
+from fsi2p.geometry.camera import pixel_scale, project, scaled_radius
 from fsi2p.geometry.metrics import inlier_mask, rmse_from_moments
 from fsi2p.records import Correspondences
 
@@ -156,8 +156,9 @@ def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: in
 def oracle_summary(files: list[Path], settings: dict[str, Any]) -> dict[str, Any]:
     """RR (mean over pairs and the eval's seeds) of PnP on all matches vs on the 5-cm inliers only."""
     pnp, data = settings["pnp"], settings["data"]
-    ref_width = data.get("pixel_reference_width")
-    threshold = pnp["reprojection_error_px"] * (data["image_size"][1] / ref_width if ref_width else 1.0)
+    # the evaluator's own scaling (with its floor), at the width the evaluation ran at
+    threshold = scaled_radius(pnp["reprojection_error_px"],
+                              pixel_scale(data["image_size"][1], data.get("pixel_reference_width")))
     rr_max = settings["thresholds"]["rr_rmse_m"]
     seeds = [int(s) for s in settings.get("seeds") or [pnp["seed"]]]
     rr: dict[str, list[float]] = {"all": [], "inliers_only": []}

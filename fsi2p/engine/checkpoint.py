@@ -345,11 +345,13 @@ def find_last_checkpoint(run_dir: str | os.PathLike) -> Path | None:
         return None
 
 
-def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config) -> Path:
+def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config,
+                    weights: dict[str, torch.Tensor] | None = None) -> Path:
     """Copy the full checkpoint folder ``src`` to ``dst`` with ``cfg`` as its stored config (weights metadata and
     state.json); everything else (weights, optimizer, RNG, position in the data) stays ``src``'s, so a run resumed
     from ``dst`` sees exactly what ``src``'s own continuation sees, under the changed config. Atomic: ``dst``
     appears complete or not at all; ``src`` is never modified (the rewritten files are new files, not links).
+    weights: ``src``'s state dict when the caller has already loaded it (read from ``src`` otherwise).
     """
     src = resolve_checkpoint(src)
     if not (src / STATE_FILE).is_file():
@@ -357,7 +359,8 @@ def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config)
                          f"train.init_checkpoint")
     dst = Path(dst)
     state = read_state(src)
-    weights, _ = load_weights(src)
+    if weights is None:
+        weights, _ = load_weights(src)
     meta = read_metadata(src)
     tmp = dst.with_name(f".tmp-{dst.name}")
     shutil.rmtree(tmp, ignore_errors=True)

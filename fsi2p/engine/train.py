@@ -860,7 +860,7 @@ def fork_run(src: str | os.PathLike, run_dir: str | os.PathLike, cfg: Config,
     source = _fork_source(src)
     weights, _ = ckpt.load_weights(source)
     ckpt.load_model_state((model_builder or default_model_builder)(cfg.model), weights, str(source))
-    return ckpt.fork_checkpoint(source, Path(run_dir) / "checkpoints" / "last", cfg)
+    return ckpt.fork_checkpoint(source, Path(run_dir) / "checkpoints" / "last", cfg, weights)
 
 
 def run(args: argparse.Namespace, *, data: DataSource | None = None,

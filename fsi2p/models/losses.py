@@ -232,7 +232,8 @@ def fine_loss(
 
     sel = sample_correspondences(corr_pixels, max_samples, cluster_size, generator)
     if sel is not None:
-        corr_pixels, corr_indices = corr_pixels[sel.to(dev)], corr_indices[sel.to(dev)]
+        sel = sel.to(dev)
+        corr_pixels, corr_indices = corr_pixels[sel], corr_indices[sel]
 
     corr_pixels = corr_pixels.long()
     flat = corr_pixels[:, 1] * image_width + corr_pixels[:, 0]  # v * W + u

@@ -231,6 +231,9 @@ class TrainConfig:
     init_checkpoint: str | None = None  # fine-tuning: a fresh run starts from these weights (ignored on --resume)
     grad_accumulation: int = 1  # micro-batches per optimizer step (per process)
     grad_clip_norm: float | None = None
+    # exponential moving average of the weights (decay per optimizer step, e.g. 0.998 ~ the last 500 steps),
+    # saved beside each checkpoint as ema.safetensors and validated as ema_* (None: off)
+    ema_decay: float | None = None
     seed: int = 7351
     deterministic: bool = True  # cudnn.deterministic, no cudnn.benchmark
     log_every: int = 10  # optimizer steps per metrics.csv row (mean over the window)
@@ -715,6 +718,8 @@ def validate_config(cfg: Config) -> None:
     positive("data.pixel_reference_width", d.pixel_reference_width, allow_none=True)
     positive("train.grad_accumulation", t.grad_accumulation)
     positive("train.grad_clip_norm", t.grad_clip_norm, allow_none=True)
+    if t.ema_decay is not None and not 0.0 < float(t.ema_decay) < 1.0:
+        raise FsI2PError(f"train.ema_decay must be in (0, 1) or null, got {t.ema_decay!r}")
     positive("train.log_every", t.log_every)
     positive("train.val_every", t.val_every)
     positive("train.max_val_pairs", t.max_val_pairs, allow_none=True)

@@ -393,6 +393,37 @@ def test_seen_rooms_preset_holds_out_sequences_of_shared_rooms(tmp_path, monkeyp
         assert (tmp_path / "one" / "synth_00" / "seq-05" / f.name).read_bytes() == f.read_bytes(), f.name
 
 
+def test_extra_train_sequences_keep_the_preset_test_and_val_sequences(tmp_path, monkeypatch):
+    # more training views of the same rooms: sequences 6, 7 go to TrainSplit.txt, sequences 1-5 are unchanged
+    small = dict(S.SEEN_ROOMS, scenes=1, frames_per_sequence=3, height=24, width=32)
+    monkeypatch.setattr(S, "SEEN_ROOMS", small)
+    assert main(["synth", "--out", str(tmp_path / "plain"), "--preset", "seen-rooms"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "more"), "--preset", "seen-rooms",
+                 "--extra-train-sequences", "2"]) == 0
+    plain, more = tmp_path / "plain" / "synth_00", tmp_path / "more" / "synth_00"
+    assert (more / "TrainSplit.txt").read_text() == "sequence1\nsequence2\nsequence3\nsequence6\nsequence7\n"
+    for f in ("ValSplit.txt", "TestSplit.txt"):
+        assert (more / f).read_text() == (plain / f).read_text()
+    for seq in ("seq-01", "seq-04", "seq-05"):
+        files = sorted((plain / seq).iterdir())
+        assert files and all((more / seq / f.name).read_bytes() == f.read_bytes() for f in files), seq
+    assert len(list((more / "seq-07").iterdir())) == len(list((plain / "seq-05").iterdir()))
+    desc = json.loads((tmp_path / "more" / "synth.json").read_text())
+    assert desc["extra_train_sequences"] == 2 and desc["sequences_per_scene"] == 7
+    assert "extra_train_sequences" not in json.loads((tmp_path / "plain" / "synth.json").read_text())
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--preset", "benchmark", "--extra-train-sequences", "1"], "needs --preset seen-rooms"),
+    (["--extra-train-sequences", "1"], "needs --preset seen-rooms"),
+    (["--preset", "seen-rooms", "--extra-train-sequences", "-1"], "non-negative"),
+])
+def test_extra_train_sequences_refused_where_they_do_not_apply(tmp_path, capsys, argv, message):
+    out = tmp_path / "x"
+    assert main(["synth", "--out", str(out)] + argv) != 0
+    assert message in capsys.readouterr().err and not out.exists()
+
+
 def test_real_seen_rooms_preset_is_fixed():
     p = S.SEEN_ROOMS
     assert p["seed"] == S.BENCHMARK["seed"] and p["scenes"] == 4 and p["sequences"] == 5

@@ -515,3 +515,63 @@ def test_fork_errors_leave_nothing_behind(tmp_path, capsys):
         assert main(["--fork", str(src), *extra, *base_overrides()]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and ("--fork" in err or "already holds" in err)
+
+
+def test_weight_average_matches_its_reference_and_swaps_back():
+    from fsi2p.engine.ema import WeightAverage, ema_reference
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 4), nn.BatchNorm1d(4))
+    history = [{k: v.clone() for k, v in model.state_dict().items()}]
+    avg = WeightAverage(model, 0.9)
+    for _ in range(5):  # random "optimizer steps", BatchNorm statistics and its step counter included
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(torch.randn_like(p))
+            model(torch.randn(8, 3))
+        avg.update(model)
+        history.append({k: v.clone() for k, v in model.state_dict().items()})
+    want = ema_reference(history, 0.9)
+    for k, v in want.items():
+        torch.testing.assert_close(avg.state[k], v, rtol=1e-6, atol=1e-6)
+    assert int(avg.state["1.num_batches_tracked"]) == 5  # integers are copied, not averaged
+    live = {k: v.clone() for k, v in model.state_dict().items()}
+    with avg.swapped_in(model):
+        torch.testing.assert_close(model[0].weight.detach(), want["0.weight"])
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in live.items())
+    with pytest.raises(ValueError):
+        WeightAverage(model, 1.0)
+
+
+def test_ema_is_checkpointed_resumed_exactly_validated_and_readable_as_weights(tmp_path):
+    """train.ema_decay: ema.safetensors beside each checkpoint (a weights file with the config), the same average
+    after a resume as without one, val rows with ema_* beside the live values, and fork keeps the average."""
+    over = {"train.ema_decay": 0.5, "train.max_iterations": 6}
+    whole = tmp_path / "whole"
+    train(toy_config(**over), whole, data=toy_source(), model_builder=tiny_model)
+    split = tmp_path / "split"
+    train(toy_config(**{**over, "train.max_iterations": 3}), split, data=toy_source(), model_builder=tiny_model)
+    train(toy_config(**over), split, resume=True, data=toy_source(), model_builder=tiny_model)
+    a = ckpt.load_ema(whole / "checkpoints" / "last")
+    b = ckpt.load_ema(split / "checkpoints" / "last")
+    live, cfg = ckpt.load_weights(whole / "checkpoints" / "last")
+    assert a is not None and a.keys() == b.keys() == live.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], live[k]) for k in a if a[k].is_floating_point())
+    ema_file = whole / "checkpoints" / "last" / ckpt.EMA_FILE
+    assert ckpt.find_weights(ema_file) == ema_file and ckpt.read_config(ema_file).train.ema_decay == 0.5
+    assert ckpt.read_metadata(ema_file)["fsi2p.weights"] == "ema"
+    val = train_rows(whole, "val")
+    assert val and all(abs(r["ema_loss"] - r["loss"]) > 0 for r in val)
+    # a fork rewrites the average's config like the model's, and keeps the average itself
+    cfg2 = toy_config(**{**over, "train.lr": 5e-3})
+    fork_run(whole, tmp_path / "fork", cfg2, tiny_model)
+    f = tmp_path / "fork" / "checkpoints" / "last"
+    assert ckpt.read_config(f / ckpt.EMA_FILE).train.lr == 5e-3
+    assert all(torch.equal(ckpt.load_ema(f)[k], a[k]) for k in a)
+    # no ema_decay: no average file; a bad decay is refused by the config
+    plain = tmp_path / "plain"
+    train(toy_config(**{"train.max_iterations": 2}), plain, data=toy_source(), model_builder=tiny_model)
+    assert ckpt.load_ema(plain / "checkpoints" / "last") is None
+    with pytest.raises(FsI2PError, match="ema_decay"):
+        train(toy_config(**{"train.ema_decay": 1.5}), tmp_path / "bad", data=toy_source(), model_builder=tiny_model)

@@ -116,6 +116,7 @@ train:                      # sec. 6
   init_checkpoint: null     # fine-tuning: start a fresh run from these weights (a run, checkpoint or .safetensors)
   grad_accumulation: 1
   grad_clip_norm: null
+  ema_decay: null           # weight EMA per optimizer step (e.g. 0.998); checkpoints get ema.safetensors
   seed: 7351
   deterministic: true
   log_every: 10

@@ -302,7 +302,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
              height: int = 480, width: int = 640, sequences: int = 2, noise: bool = True, progress: bool = True,
              workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None,
              sequence_splits: dict[str, list[int]] | None = None, first_sequence: int = 1,
-             trajectories: str = "walk") -> dict:
+             trajectories: str = "walk", extra_train_sequences: int = 0) -> dict:
     """Render ``scenes`` rooms into ``out`` in the ``fmt`` layout; returns the description written to synth.json.
 
     ``frames`` is per scene: in 7scenes it is split over ``sequences`` sequences (seq-01 …); in rgbdv2 each scene is
@@ -315,6 +315,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
     renders just sequence 5 of each room, exactly as a 5-sequence run of the same seed and frame count does.
     ``trajectories``: "walk" (free walks through the whole room) or "focus" (all sequences of a room in one viewing
     region, looking at one part of it; :func:`~fsi2p.data.synth_trajectory.make_focus`).
+    ``extra_train_sequences`` is only recorded in synth.json (see :func:`generate_benchmark`).
     Output appears atomically: everything is written to a hidden folder beside ``out`` and renamed at the end.
     """
     _check_generate_arguments(fmt, scenes, frames, seed, height, width, sequences, workers, first_sequence, splits,
@@ -369,6 +370,8 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
             desc["trajectories"] = trajectories
         if preset is not None and "preset_version" in preset_spec(preset):
             desc["preset_version"] = preset_spec(preset)["preset_version"]
+        if extra_train_sequences:  # the plain preset's synth.json stays byte-identical
+            desc["extra_train_sequences"] = int(extra_train_sequences)
 
         state = {"scenes": scene_objs, "K": K, "height": height, "width": width, "noise": noise, "seed": int(seed)}
         _render_all(jobs, state, workers, progress)
@@ -409,20 +412,35 @@ def _render_all(jobs: list[_Job], state: dict[str, Any], workers: int, progress:
 
 
 def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: int = 1,
-                       preset: str = "benchmark") -> dict:
+                       preset: str = "benchmark", extra_train_sequences: int = 0) -> dict:
     """A fixed, versioned benchmark of :data:`PRESETS`: ``benchmark`` (:data:`BENCHMARK`, disjoint train/val/test
-    rooms, RGB-D V2-like) or ``seen-rooms`` (:data:`SEEN_ROOMS`, held-out sequences of the training rooms)."""
+    rooms, RGB-D V2-like) or ``seen-rooms`` (:data:`SEEN_ROOMS`, held-out sequences of the training rooms).
+
+    ``extra_train_sequences`` (seen-rooms only): render that many more training sequences per room, numbered after
+    the preset's own (6, 7, …) and listed in TrainSplit.txt. Sequences are seeded by number, so the preset's
+    sequences (its validation and test ones included) stay byte-identical: a larger training set, the same test.
+    """
     p = preset_spec(preset)
+    n_seq = p["sequences"]
+    if not isinstance(extra_train_sequences, (int, np.integer)) or extra_train_sequences < 0:
+        raise FsI2PError(f"--extra-train-sequences must be a non-negative integer, got {extra_train_sequences!r}")
     if "train_scenes" in p:
+        if extra_train_sequences:
+            raise FsI2PError(f"--extra-train-sequences needs --preset seen-rooms (the {preset} preset splits rooms, "
+                             "not sequences)")
         split_args: dict[str, Any] = {"splits": {"train": p["train_scenes"], "val": p["val_scenes"],
                                                  "test": p["test_scenes"]}}
     else:
-        split_args = {"sequence_splits": {"train": p["train_sequences"], "val": p["val_sequences"],
+        extra = list(range(n_seq + 1, n_seq + 1 + extra_train_sequences))
+        split_args = {"sequence_splits": {"train": p["train_sequences"] + extra, "val": p["val_sequences"],
                                           "test": p["test_sequences"]}}
-    return generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * p["sequences"],
-                    seed=p["seed"], height=p["height"], width=p["width"], sequences=p["sequences"],
+        n_seq += extra_train_sequences
+    desc = generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * n_seq,
+                    seed=p["seed"], height=p["height"], width=p["width"], sequences=n_seq,
                     noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
-                    trajectories=p.get("trajectories", "walk"), **split_args)
+                    trajectories=p.get("trajectories", "walk"), extra_train_sequences=extra_train_sequences,
+                    **split_args)
+    return desc
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -447,6 +465,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default=None,
                         help="a fixed synthetic benchmark (fixes all else): 'benchmark' (unseen test rooms) or "
                              "'seen-rooms' (held-out sequences of the training rooms, the 7-Scenes protocol)")
+    parser.add_argument("--extra-train-sequences", type=int, default=0,
+                        help="with --preset seen-rooms: that many more training sequences per room (numbered 6, 7, "
+                             "...); the preset's validation and test sequences stay byte-identical (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -456,8 +477,11 @@ def run(args: argparse.Namespace) -> int:
         given = [f"--{k}" for k in fixed if getattr(args, k) is not None] + (["--no-noise"] if args.no_noise else [])
         if given:
             raise FsI2PError(f"--preset {args.preset} fixes {', '.join(given)}; leave them out")
-        desc = generate_benchmark(args.out, workers=args.workers, preset=args.preset)
+        desc = generate_benchmark(args.out, workers=args.workers, preset=args.preset,
+                                  extra_train_sequences=args.extra_train_sequences)
     else:
+        if args.extra_train_sequences:
+            raise FsI2PError("--extra-train-sequences needs --preset seen-rooms")
         def val(name: str, default: Any) -> Any:
             v = getattr(args, name)
             return default if v is None else v

@@ -35,6 +35,7 @@ from fsi2p.config import Config, config_from_json, config_to_dict, config_to_jso
 from fsi2p.errors import FsI2PError
 
 MODEL_FILE = "model.safetensors"
+EMA_FILE = "ema.safetensors"  # the weight average (train.ema_decay): a weights file like MODEL_FILE
 STATE_TENSORS_FILE = "state.safetensors"
 STATE_FILE = "state.json"
 RNG_FILE = "rng-rank{rank}.safetensors"
@@ -251,12 +252,17 @@ def write_rng_file(directory: str | os.PathLike, rank: int, device: torch.device
 
 def write_checkpoint_files(directory: str | os.PathLike, *, model: nn.Module, cfg: Config,
                            optimizer: torch.optim.Optimizer | None, scheduler: Any | None,
-                           progress: dict[str, Any]) -> None:
-    """Write weights, optimizer/scheduler state and ``progress`` (JSON-able) into ``directory`` (state.json last)."""
+                           progress: dict[str, Any], ema: dict[str, torch.Tensor] | None = None) -> None:
+    """Write weights, optimizer/scheduler state and ``progress`` (JSON-able) into ``directory`` (state.json last).
+
+    ``ema``: the weight average's state dict, written as :data:`EMA_FILE` (a weights file any command reads).
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    save_weights(directory / MODEL_FILE, model, cfg,
-                 extra={"fsi2p.step": str(progress.get("step", 0)), "fsi2p.epoch": str(progress.get("epoch", 0))})
+    where = {"fsi2p.step": str(progress.get("step", 0)), "fsi2p.epoch": str(progress.get("epoch", 0))}
+    save_weights(directory / MODEL_FILE, model, cfg, extra=where)
+    if ema is not None:
+        save_weights(directory / EMA_FILE, ema, cfg, extra={**where, "fsi2p.weights": "ema"})
     tensors: dict[str, torch.Tensor] = {}
     state: dict[str, Any] = {"format": STATE_FORMAT, "fsi2p_version": __version__,
                              "progress": _jsonable(progress, "progress"), "config": config_to_dict(cfg)}
@@ -371,6 +377,12 @@ def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config,
             (tmp / name).unlink()  # break the hard links before writing the new versions
         keep = {k: v for k, v in meta.items() if k not in ("format", "fsi2p.version", CONFIG_KEY)}
         save_weights(tmp / MODEL_FILE, weights, cfg, extra=keep)
+        if (tmp / EMA_FILE).is_file():  # the weight average carries the config too
+            ema, _ = load_weights(src / EMA_FILE)
+            ema_meta = {k: v for k, v in read_metadata(src / EMA_FILE).items()
+                        if k not in ("format", "fsi2p.version", CONFIG_KEY)}
+            (tmp / EMA_FILE).unlink()
+            save_weights(tmp / EMA_FILE, ema, cfg, extra=ema_meta)
         state["progress"] = _jsonable(state["progress"], "progress")
         state["config"] = config_to_dict(cfg)
         write_bytes(tmp / STATE_FILE, json.dumps(state, indent=1).encode(), fsync=True)
@@ -378,6 +390,12 @@ def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config,
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return commit_directory(tmp, dst)
+
+
+def load_ema(directory: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor] | None:
+    """The weight average stored in a checkpoint folder (:data:`EMA_FILE`), or None when it has none."""
+    path = resolve_checkpoint(directory) / EMA_FILE
+    return load_weights(path, device=device)[0] if path.is_file() else None
 
 
 def read_state(directory: str | os.PathLike) -> dict[str, Any]:

@@ -50,6 +50,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
 from fsi2p.config import Config, apply_overrides, load_config, save_config
 from fsi2p.engine import checkpoint as ckpt
+from fsi2p.engine.ema import WeightAverage
 from fsi2p.engine.distributed import (DistInfo, barrier, broadcast_ints, cleanup, init_distributed, no_sync,
                                       reduce_sums, wrap_model)
 from fsi2p.engine.logging import MetricsLogger
@@ -444,7 +445,8 @@ class Trainer:
         barrier(self.dist)
         if self.dist.is_main:
             ckpt.write_checkpoint_files(tmp, model=self.core, cfg=self.cfg, optimizer=self.optimizer,
-                                        scheduler=None, progress=progress)
+                                        scheduler=None, progress=progress,
+                                        ema=None if self.ema is None else self.ema.state)
             for name in names[1:]:
                 extra = root / f".tmp-{name}"
                 if extra.exists():
@@ -518,10 +520,24 @@ class Trainer:
         self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.last_val: dict[str, float] = {}
         self.resumed = last is not None  # the lr needs no scheduler state: it is learning_rate(step, epoch)
+        self.ema: WeightAverage | None = None
         if last is None:
+            self._start_ema(model, None)
             seed_everything(derive_seed(tc.seed, self.dist.rank))  # training RNG stream of this rank
             return model, train_ds, val_ds, _Position()
-        return model, train_ds, val_ds, self._restore(last, model)
+        pos = self._restore(last, model)
+        self._start_ema(model, last)
+        return model, train_ds, val_ds, pos
+
+    def _start_ema(self, model: nn.Module, last: Path | None) -> None:
+        """The weight average (train.ema_decay): the checkpoint's own, else started at the current weights."""
+        decay = self.cfg.train.ema_decay
+        if decay is None:
+            return
+        state = None if last is None else ckpt.load_ema(last, device=self.device)
+        if last is not None and state is None:
+            self.info(f"{last} has no weight average: it starts at the resumed weights")
+        self.ema = WeightAverage(model, float(decay), state)
 
     def _restore(self, last: Path, model: nn.Module) -> _Position:
         state = ckpt.load_checkpoint(last, model, optimizer=self.optimizer, rank=self.dist.rank, device=self.device)
@@ -652,6 +668,8 @@ class Trainer:
             group["lr"] = learning_rate(tc, pos.step, pos.epoch)
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None:
+            self.ema.update(self.core)
         pos.step += 1
 
     def _end_epoch(self, pos: _Position) -> bool:
@@ -687,6 +705,9 @@ class Trainer:
             return {}
         t0 = time.perf_counter()
         values = self.validate(self.val_loader)
+        if self.ema is not None:  # the average on the same pairs, logged beside the live weights as ema_*
+            with self.ema.swapped_in(self.core):
+                values.update({f"ema_{k}": v for k, v in self.validate(self.val_loader).items()})
         self.logger.log("val", step, epoch + 1, values, lr=float(self.optimizer.param_groups[0]["lr"]))
         shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
         self.info(f"validation after epoch {epoch + 1} / step {step}: {shown} ({time.perf_counter() - t0:.1f} s)")

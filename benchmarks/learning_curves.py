@@ -4,6 +4,9 @@ and CPU hours. Writes JSON + Markdown + PNG. RR is the mean over the evaluation'
     python benchmarks/learning_curves.py --runs runs/seen-a runs/tum-scratch --evals 'eval-[0-9]*' \
         --out benchmarks/results/learning-curves
 
+A run may be given as ``LABEL=RUN:GLOB`` to plot one run's evaluations twice under two labels, e.g. its live and its
+averaged weights: ``--runs live=runs/x:'eval-*-model-rp8' ema=runs/x:'eval-*-ema-rp8'``.
+
 Each run folder holds the trainer's ``metrics.csv`` and evaluation folders (``fsi2p eval --out RUN/eval-STEP``) whose
 ``metrics.json`` names the checkpoint step. CPU hours are the training time up to that step, summed from the logged
 ``sec_per_iter`` windows (so they count the machine as it was while the run trained, shared or not).
@@ -67,6 +70,13 @@ def collect(run: Path, pattern: str) -> list[dict[str, Any]]:
     return sorted(points, key=lambda p: (p["step"], p["eval"]))
 
 
+def parse_series(item: str, default_glob: str) -> tuple[str, Path, str]:
+    """``RUN``, ``LABEL=RUN`` or ``LABEL=RUN:GLOB`` -> (label, run folder, glob of its evaluation folders)."""
+    label, _, rest = item.partition("=") if "=" in item else ("", "", item)
+    run, _, pattern = rest.partition(":") if label else (rest, "", "")
+    return (label or Path(run).name), Path(run), (pattern or default_glob)
+
+
 def _pct(x: Any) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{100 * x:.1f}"
 
@@ -120,11 +130,15 @@ def plot(runs: dict[str, list[dict[str, Any]]], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", nargs="+", required=True, help="run folders")
+    ap.add_argument("--runs", nargs="+", required=True,
+                    help="run folders; LABEL=RUN:GLOB names a series and its own evaluation glob")
     ap.add_argument("--evals", default="eval-*", help="glob of evaluation folders inside each run")
     ap.add_argument("--out", required=True, help="output stem: OUT.json, OUT.md, OUT.png")
     args = ap.parse_args(argv)
-    runs = {Path(r).name: collect(Path(r), args.evals) for r in args.runs}
+    runs = {}
+    for item in args.runs:
+        label, run, pattern = parse_series(item, args.evals)
+        runs[label] = collect(run, pattern)
     command = "python benchmarks/learning_curves.py " + " ".join(sys.argv[1:] if argv is None else argv)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

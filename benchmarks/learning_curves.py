@@ -27,14 +27,19 @@ sys.path.insert(0, str(HERE.parent))
 
 
 def training_hours(metrics_csv: Path) -> list[tuple[int, float]]:
-    """(step, hours of training up to that step) at every logged train row."""
-    out, prev, total = [], 0, 0.0
-    for r in csv.DictReader(metrics_csv.open()):
-        if r["split"] != "train":
-            continue
-        step = int(r["step"])
-        total += max(step - prev, 0) * float(r["sec_per_iter"] or 0.0)
-        prev = step
+    """(step, hours of training up to that step) at every logged train row.
+
+    The first row's window is taken as long as the second's, so a fork (whose log starts at its source's step)
+    counts its own hours only, and a run from step 0 counts its first window as before."""
+    rows = [(int(r["step"]), float(r["sec_per_iter"] or 0.0)) for r in csv.DictReader(metrics_csv.open())
+            if r["split"] == "train"]
+    out, total = [], 0.0
+    for k, (step, sec) in enumerate(rows):
+        if k == 0:
+            window = min(step, rows[1][0] - step) if len(rows) > 1 else step
+        else:
+            window = step - rows[k - 1][0]
+        total += max(window, 0) * sec
         out.append((step, total / 3600.0))
     return out
 

@@ -51,3 +51,12 @@ def test_two_labelled_series_of_one_run(tmp_path):
     md = out.with_suffix(".md").read_text()
     assert "| ema | eval-400-ema-rp8 | test | 400 | 0.40 | 30.0 ± 1.0 (2 seeds) | 40.0 |" in md
     assert out.with_suffix(".png").stat().st_size > 1000
+
+
+def test_a_fork_counts_its_own_hours_only(tmp_path):
+    csv = tmp_path / "metrics.csv"
+    csv.write_text("split,step,epoch,lr,sec_per_iter,loss\ntrain,2520,6,1e-4,2.0,1\ntrain,2540,6,1e-4,4.0,1\n"
+                   "val,2540,6,1e-4,,1\n")
+    assert LC.training_hours(csv) == [(2520, 40 / 3600), (2540, 120 / 3600)]
+    csv.write_text("split,step,epoch,lr,sec_per_iter,loss\ntrain,20,1,1e-4,2.0,1\ntrain,40,1,1e-4,2.0,1\n")
+    assert LC.training_hours(csv) == [(20, 40 / 3600), (40, 80 / 3600)]

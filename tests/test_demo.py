@@ -3,6 +3,7 @@ the ground-truth-only mode and its user errors."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -96,15 +97,15 @@ def test_shipped_checkpoint_loads_without_pickle_and_is_fsi2p():
 
     with safe_open(str(api.DEMO_CHECKPOINT), "pt") as f:  # safetensors: tensors + JSON metadata, no code
         meta = f.metadata()
-    # ablation-m7 is fsi2p-cpu-small under its Table-2 name (the same config, see configs/ablation-m7.yaml)
-    assert json.loads(meta["fsi2p.config"])["name"] in ("fsi2p-cpu-small", "ablation-m7")
+    # the card names the shipped model's config (the best registering model: 2D3D-MATR at cpu-small size until an
+    # FS-I2P variant registers better, issue "the paper's claims")
+    name = json.loads(meta["fsi2p.config"])["name"]
     assert api.DEMO_CHECKPOINT.stat().st_size < 30 * 2 ** 20
     card = json.loads((api.DEMO_CHECKPOINT.parent / "demo.json").read_text())
-    assert "command" in card and "metrics" in card
+    assert "command" in card and "metrics" in card and card["model"].startswith(name)
+    assert card["sha256"] == hashlib.sha256(api.DEMO_CHECKPOINT.read_bytes()).hexdigest()
     reg = api.Registrator.from_checkpoint(None, device="cpu")
-    m = reg.cfg.model
-    assert m.interaction.enabled and m.interaction.focus and m.interaction.sweep and m.interaction.hts
-    assert m.policy.enabled and reg.cfg.data.neighbor_limits is not None
+    assert reg.cfg.name == name and reg.cfg.data.neighbor_limits is not None
 
 
 def test_export_half_keeps_config_and_halves_the_file(toy_ckpt, tmp_path, capsys):

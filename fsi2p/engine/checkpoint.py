@@ -365,24 +365,15 @@ def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config,
                          f"train.init_checkpoint")
     dst = Path(dst)
     state = read_state(src)
-    if weights is None:
-        weights, _ = load_weights(src)
-    meta = read_metadata(src)
     tmp = dst.with_name(f".tmp-{dst.name}")
     shutil.rmtree(tmp, ignore_errors=True)
     dst.parent.mkdir(parents=True, exist_ok=True)
     try:
         copy_directory(src, tmp)
-        for name in (MODEL_FILE, STATE_FILE):
-            (tmp / name).unlink()  # break the hard links before writing the new versions
-        keep = {k: v for k, v in meta.items() if k not in ("format", "fsi2p.version", CONFIG_KEY)}
-        save_weights(tmp / MODEL_FILE, weights, cfg, extra=keep)
-        if (tmp / EMA_FILE).is_file():  # the weight average carries the config too
-            ema, _ = load_weights(src / EMA_FILE)
-            ema_meta = {k: v for k, v in read_metadata(src / EMA_FILE).items()
-                        if k not in ("format", "fsi2p.version", CONFIG_KEY)}
-            (tmp / EMA_FILE).unlink()
-            save_weights(tmp / EMA_FILE, ema, cfg, extra=ema_meta)
+        (tmp / STATE_FILE).unlink()  # break the hard link before writing the new version
+        _restamp(src / MODEL_FILE, tmp / MODEL_FILE, cfg, weights)
+        if (src / EMA_FILE).is_file():  # the weight average carries the config too
+            _restamp(src / EMA_FILE, tmp / EMA_FILE, cfg)
         state["progress"] = _jsonable(state["progress"], "progress")
         state["config"] = config_to_dict(cfg)
         write_bytes(tmp / STATE_FILE, json.dumps(state, indent=1).encode(), fsync=True)
@@ -390,6 +381,16 @@ def fork_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, cfg: Config,
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return commit_directory(tmp, dst)
+
+
+def _restamp(src: Path, dst: Path, cfg: Config, weights: dict[str, torch.Tensor] | None = None) -> None:
+    """Write ``src``'s weights (or ``weights``) to ``dst`` with ``cfg`` as the stored config, its other metadata kept.
+    ``dst`` is removed first, so a hard link to ``src`` is broken and ``src`` never changes."""
+    if weights is None:
+        weights, _ = load_weights(src)
+    keep = {k: v for k, v in read_metadata(src).items() if k not in ("format", "fsi2p.version", CONFIG_KEY)}
+    dst.unlink(missing_ok=True)
+    save_weights(dst, weights, cfg, extra=keep)
 
 
 def load_ema(directory: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, torch.Tensor] | None:

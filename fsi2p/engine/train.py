@@ -50,9 +50,9 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
 from fsi2p.config import Config, apply_overrides, load_config, save_config
 from fsi2p.engine import checkpoint as ckpt
-from fsi2p.engine.ema import WeightAverage
 from fsi2p.engine.distributed import (DistInfo, barrier, broadcast_ints, cleanup, init_distributed, no_sync,
                                       reduce_sums, wrap_model)
+from fsi2p.engine.ema import WeightAverage
 from fsi2p.engine.logging import MetricsLogger
 from fsi2p.errors import FsI2PError
 

@@ -435,12 +435,11 @@ def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: i
         split_args = {"sequence_splits": {"train": p["train_sequences"] + extra, "val": p["val_sequences"],
                                           "test": p["test_sequences"]}}
         n_seq += extra_train_sequences
-    desc = generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * n_seq,
+    return generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * n_seq,
                     seed=p["seed"], height=p["height"], width=p["width"], sequences=n_seq,
                     noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
                     trajectories=p.get("trajectories", "walk"), extra_train_sequences=extra_train_sequences,
                     **split_args)
-    return desc
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -543,6 +543,27 @@ def test_weight_average_matches_its_reference_and_swaps_back():
         WeightAverage(model, 1.0)
 
 
+def test_validation_of_live_and_average_in_one_pass_equals_two_separate_passes(tmp_path):
+    """The trainer loads each validation batch once for both weight sets; with a loss that draws random numbers the
+    values still equal a pass of each set alone (own RNG stream per set), so live values do not depend on the EMA."""
+    from fsi2p.engine.train import Trainer
+
+    t = Trainer(toy_config(**{"train.ema_decay": 0.5, "train.max_iterations": 3}), tmp_path / "run",
+                data=toy_source(), model_builder=tiny_model)
+    t.fit()
+    both = t.validate(t.val_loader, t.ema)
+    live = t.validate(t.val_loader)
+    with t.ema.swapped_in(t.core):
+        alone = t.validate(t.val_loader)
+    assert live and both == {**live, **{f"ema_{k}": v for k, v in alone.items()}}
+    assert both["ema_loss"] != both["loss"]
+    # and the logged live values are those of the same run without an average
+    plain = tmp_path / "plain"
+    train(toy_config(**{"train.max_iterations": 3}), plain, data=toy_source(), model_builder=tiny_model)
+    a, b = train_rows(tmp_path / "run", "val"), train_rows(plain, "val")
+    assert a and [r["loss"] for r in a] == [r["loss"] for r in b]
+
+
 def test_ema_is_checkpointed_resumed_exactly_validated_and_readable_as_weights(tmp_path):
     """train.ema_decay: ema.safetensors beside each checkpoint (a weights file with the config), the same average
     after a resume as without one, val rows with ema_* beside the live values, and fork keeps the average."""

@@ -98,6 +98,39 @@ def seeded(seed: int, device: torch.device) -> Iterator[None]:
         yield
 
 
+class _RngStream:
+    """A saved set of the python / numpy / torch-CPU (and ``device``'s CUDA) RNG states, started at the current ones.
+
+    ``active()`` runs a block on this stream and keeps where it got to, so two computations can be interleaved batch
+    by batch and each still sees the random numbers it would have seen alone."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.index = device.index or 0
+        self.state = self._get()
+
+    def _get(self) -> tuple:
+        cuda = torch.cuda.get_rng_state(self.index) if self.cuda else None
+        return random.getstate(), np.random.get_state(), torch.get_rng_state(), cuda
+
+    def _set(self, state: tuple) -> None:
+        random.setstate(state[0])
+        np.random.set_state(state[1])
+        torch.set_rng_state(state[2])
+        if self.cuda:
+            torch.cuda.set_rng_state(state[3], self.index)
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[None]:
+        outside = self._get()
+        self._set(self.state)
+        try:
+            yield
+        finally:
+            self.state = self._get()
+            self._set(outside)
+
+
 def worker_init_fn(worker_id: int, nice: int = 0) -> None:
     """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does); ``nice`` is
     added to the worker's niceness (``data.worker_nice``)."""
@@ -461,25 +494,35 @@ class Trainer:
                 "world_size": self.dist.world_size, "last_val": self.last_val, "time": time.time()}
 
     # ---- validation
-    def validate(self, loader: DataLoader | None) -> dict[str, float]:
+    def validate(self, loader: DataLoader | None, average: WeightAverage | None = None) -> dict[str, float]:
+        """Mean validation losses of the live weights and, given ``average``, of the average as ``ema_*``.
+
+        Each batch is loaded once and run by both weight sets; each set draws from its own RNG stream, seeded alike,
+        so the values equal two separate passes (the live ones those of a run without the average)."""
         if loader is None:
             return {}
         core = self.core
         was_training = core.training
         core.eval()
+        sets: list[tuple[str, WeightAverage | None]] = [("", None)] + ([("ema_", average)] if average else [])
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         with torch.no_grad(), seeded(derive_seed(self.cfg.train.seed, 2), self.device):
-            for batch in loader:
+            batches = iter(loader)
+            streams = {prefix: _RngStream(self.device) for prefix, _ in sets}
+            for batch in batches:
                 batch = _to_device(batch, self.device)
-                with autocast(self.cfg.train.amp, self.device):
-                    outputs = core(batch)
-                losses = core.compute_loss(batch, _fp32(outputs))
-                for k, v in losses.items():
-                    x = _scalar(v, k)
-                    if math.isfinite(x):
-                        sums[k] = sums.get(k, 0.0) + x
-                        counts[k] = counts.get(k, 0) + 1
+                for prefix, weights in sets:
+                    swap = weights.swapped_in(core) if weights is not None else contextlib.nullcontext()
+                    with streams[prefix].active(), swap:
+                        with autocast(self.cfg.train.amp, self.device):
+                            outputs = core(batch)
+                        losses = core.compute_loss(batch, _fp32(outputs))
+                    for k, v in losses.items():
+                        x = _scalar(v, k)
+                        if math.isfinite(x):
+                            sums[prefix + k] = sums.get(prefix + k, 0.0) + x
+                            counts[prefix + k] = counts.get(prefix + k, 0) + 1
         core.train(was_training)
         return reduce_sums(sums, counts, self.dist)
 
@@ -704,10 +747,7 @@ class Trainer:
         if self.val_loader is None:
             return {}
         t0 = time.perf_counter()
-        values = self.validate(self.val_loader)
-        if self.ema is not None:  # the average on the same pairs, logged beside the live weights as ema_*
-            with self.ema.swapped_in(self.core):
-                values.update({f"ema_{k}": v for k, v in self.validate(self.val_loader).items()})
+        values = self.validate(self.val_loader, self.ema)  # the average on the same pairs as ema_*
         self.logger.log("val", step, epoch + 1, values, lr=float(self.optimizer.param_groups[0]["lr"]))
         shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
         self.info(f"validation after epoch {epoch + 1} / step {step}: {shown} ({time.perf_counter() - t0:.1f} s)")

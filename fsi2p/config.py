@@ -228,6 +228,9 @@ class TrainConfig:
     lr_gamma: float = 0.95
     lr_schedule: Literal["epoch", "iteration"] = "epoch"  # epoch = the reference's StepLR; iteration = per step
     warmup_iterations: int = 0  # linear warm-up from lr / warmup_iterations over the first optimizer steps
+    # linear decay to zero over the last anneal_iterations steps before max_iterations (0: off); a fork of a
+    # run at step S with max_iterations=S+N, anneal_iterations=N anneals from where that run stands
+    anneal_iterations: int = 0
     init_checkpoint: str | None = None  # fine-tuning: a fresh run starts from these weights (ignored on --resume)
     grad_accumulation: int = 1  # micro-batches per optimizer step (per process)
     grad_clip_norm: float | None = None
@@ -715,6 +718,10 @@ def validate_config(cfg: Config) -> None:
         raise FsI2PError(f"train.lr_schedule must be 'epoch' or 'iteration', got {t.lr_schedule!r}")
     if t.warmup_iterations < 0:
         raise FsI2PError(f"train.warmup_iterations must be >= 0, got {t.warmup_iterations}")
+    if t.anneal_iterations < 0:
+        raise FsI2PError(f"train.anneal_iterations must be >= 0, got {t.anneal_iterations}")
+    if t.anneal_iterations and t.max_iterations is None:
+        raise FsI2PError("train.anneal_iterations needs train.max_iterations (it anneals towards that step)")
     positive("data.pixel_reference_width", d.pixel_reference_width, allow_none=True)
     positive("train.grad_accumulation", t.grad_accumulation)
     positive("train.grad_clip_norm", t.grad_clip_norm, allow_none=True)

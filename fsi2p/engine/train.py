@@ -759,12 +759,16 @@ def learning_rate(tc: Any, step: int, epoch: int) -> float:
 
     ``lr_schedule=epoch``: lr * gamma^(epoch // lr_step), the reference's StepLR stepped once per epoch (a small
     training set decays it fast: 0.95^epochs). ``iteration``: lr * gamma^(step // lr_step), independent of the
-    dataset size. Both with a linear warm-up over the first ``warmup_iterations`` steps.
+    dataset size. Both with a linear warm-up over the first ``warmup_iterations`` steps and, with
+    ``anneal_iterations`` N, a linear decay over the last N steps before ``max_iterations`` M: factor (M - step) / N
+    (the "stable, then decay" shape; the last step runs at lr / N).
     """
     count = epoch if tc.lr_schedule == "epoch" else step
     lr = tc.lr * tc.lr_gamma ** (count // tc.lr_step)
     if tc.warmup_iterations and step < tc.warmup_iterations:
         lr *= (step + 1) / tc.warmup_iterations
+    if tc.anneal_iterations and step >= tc.max_iterations - tc.anneal_iterations:
+        lr *= max(tc.max_iterations - step, 0) / tc.anneal_iterations
     return float(lr)
 
 

@@ -75,16 +75,29 @@ def seed_everything(seed: int) -> None:
 @contextlib.contextmanager
 def isolated_rng(seed: int) -> Iterator[None]:
     """Run the block with python/numpy/torch-CPU RNGs seeded from ``seed``; restore the previous states after."""
-    py, npy, th = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    saved = _rng_states(None)
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.default_generator.manual_seed(seed)  # CPU only: CUDA RNG state is left alone
     try:
         yield
     finally:
-        random.setstate(py)
-        np.random.set_state(npy)
-        torch.set_rng_state(th)
+        _set_rng_states(saved, None)
+
+
+def _rng_states(cuda_index: int | None) -> tuple:
+    """The python / numpy / torch-CPU RNG states, and CUDA device ``cuda_index``'s (None: no CUDA)."""
+    cuda = torch.cuda.get_rng_state(cuda_index) if cuda_index is not None else None
+    return random.getstate(), np.random.get_state(), torch.get_rng_state(), cuda
+
+
+def _set_rng_states(states: tuple, cuda_index: int | None) -> None:
+    """Restore what :func:`_rng_states` returned for the same ``cuda_index``."""
+    random.setstate(states[0])
+    np.random.set_state(states[1])
+    torch.set_rng_state(states[2])
+    if cuda_index is not None:
+        torch.cuda.set_rng_state(states[3], cuda_index)
 
 
 @contextlib.contextmanager
@@ -105,30 +118,18 @@ class _RngStream:
     by batch and each still sees the random numbers it would have seen alone."""
 
     def __init__(self, device: torch.device) -> None:
-        self.cuda = device.type == "cuda"
-        self.index = device.index or 0
-        self.state = self._get()
-
-    def _get(self) -> tuple:
-        cuda = torch.cuda.get_rng_state(self.index) if self.cuda else None
-        return random.getstate(), np.random.get_state(), torch.get_rng_state(), cuda
-
-    def _set(self, state: tuple) -> None:
-        random.setstate(state[0])
-        np.random.set_state(state[1])
-        torch.set_rng_state(state[2])
-        if self.cuda:
-            torch.cuda.set_rng_state(state[3], self.index)
+        self.cuda_index = (device.index or 0) if device.type == "cuda" else None
+        self.state = _rng_states(self.cuda_index)
 
     @contextlib.contextmanager
     def active(self) -> Iterator[None]:
-        outside = self._get()
-        self._set(self.state)
+        outside = _rng_states(self.cuda_index)
+        _set_rng_states(self.state, self.cuda_index)
         try:
             yield
         finally:
-            self.state = self._get()
-            self._set(outside)
+            self.state = _rng_states(self.cuda_index)
+            _set_rng_states(outside, self.cuda_index)
 
 
 def worker_init_fn(worker_id: int, nice: int = 0) -> None:
@@ -508,7 +509,7 @@ class Trainer:
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         with torch.no_grad(), seeded(derive_seed(self.cfg.train.seed, 2), self.device):
-            batches = iter(loader)
+            batches = iter(loader)  # first: the loader draws its base seed here, as in a pass of one set alone
             streams = {prefix: _RngStream(self.device) for prefix, _ in sets}
             for batch in batches:
                 batch = _to_device(batch, self.device)

@@ -222,6 +222,9 @@ class TrainConfig:
 
     epochs: int = 20
     max_iterations: int | None = None  # optimizer steps; when set it replaces ``epochs`` as the stopping rule
+    # wall-clock budget of this invocation (a lent machine, a cluster slot): stop at the first optimizer step after
+    # it, validate and save checkpoints/last as at max_iterations; --resume continues exactly (None: no budget)
+    max_minutes: float | None = None
     lr: float = 1e-4  # per process; DDP averages gradients, the LR is NOT scaled by the world size
     weight_decay: float = 1e-6
     lr_step: int = 1  # decay step size, in epochs (lr_schedule=epoch) or optimizer steps (lr_schedule=iteration)
@@ -718,6 +721,8 @@ def validate_config(cfg: Config) -> None:
         raise FsI2PError(f"train.lr_schedule must be 'epoch' or 'iteration', got {t.lr_schedule!r}")
     if t.warmup_iterations < 0:
         raise FsI2PError(f"train.warmup_iterations must be >= 0, got {t.warmup_iterations}")
+    if t.max_minutes is not None and not t.max_minutes > 0:
+        raise FsI2PError(f"train.max_minutes must be > 0, got {t.max_minutes}")
     if t.anneal_iterations < 0:
         raise FsI2PError(f"train.anneal_iterations must be >= 0, got {t.anneal_iterations}")
     if t.anneal_iterations and t.max_iterations is None:

@@ -215,6 +215,30 @@ def test_resume_with_accumulation_in_process(tmp_path):
     assert [(r["loss"], r["lr"]) for r in a] == [(r["loss"], r["lr"]) for r in b]
 
 
+def test_max_minutes_stops_on_the_clock_and_resume_continues_exactly(tmp_path, monkeypatch):
+    """train.max_minutes: with a clock that advances one minute per reading, a 2.5-minute budget stops after step
+    3 (mid-epoch), saves last with its data position, and --resume without a budget ends where a straight run does."""
+    import fsi2p.engine.train as train_module
+
+    minutes = iter(range(10_000))
+    monkeypatch.setattr(train_module, "_now", lambda: 60.0 * next(minutes))
+    ref = tmp_path / "ref"
+    train(toy_config(**{"train.max_iterations": 6}), ref, data=toy_source(), model_builder=tiny_model)
+    run = tmp_path / "run"
+    res = train(toy_config(**{"train.max_iterations": 6, "train.max_minutes": 2.5}), run, data=toy_source(),
+                model_builder=tiny_model)
+    assert res.step == 3
+    assert ckpt.read_state(run / "checkpoints" / "last")["progress"]["step"] == 3
+    res = train(toy_config(**{"train.max_iterations": 6}), run, resume=True, data=toy_source(),
+                model_builder=tiny_model)
+    assert res.step == 6
+    a, b = train_rows(ref), train_rows(run)
+    assert [r["step"] for r in b] == [1, 2, 3, 4, 5, 6]
+    assert [(r["loss"], r["lr"]) for r in a] == [(r["loss"], r["lr"]) for r in b]
+    with pytest.raises(FsI2PError, match="max_minutes"):
+        toy_config(**{"train.max_minutes": 0})
+
+
 def test_gradient_accumulation_equals_one_step_on_the_mean_gradient(tmp_path):
     cfg = toy_config(**{"train.grad_accumulation": 2, "train.max_iterations": 1})
     res = train(cfg, tmp_path / "run", data=toy_source(), model_builder=tiny_model_deterministic)

@@ -622,6 +622,7 @@ class Trainer:
                   f"{self.dist.world_size * tc.grad_accumulation}, stop at "
                   + (f"{tc.max_iterations} steps" if tc.max_iterations is not None else f"{tc.epochs} epochs"))
         self.window = _Window()
+        self._clock_start, self._time_up = _now(), False
         done = self._finished(pos)
         model.train()
         while not done:
@@ -634,11 +635,24 @@ class Trainer:
         return TrainResult(model=model, step=pos.step, epoch=pos.epoch, run_dir=self.run_dir, last_val=self.last_val)
 
     def _finished(self, pos: _Position) -> bool:
-        """The stopping rule: ``max_iterations`` optimizer steps when set, else ``epochs`` complete epochs."""
+        """The stopping rule: ``max_iterations`` optimizer steps when set, else ``epochs`` complete epochs; and
+        ``max_minutes`` of this invocation, as latched by ``_check_clock`` after the last optimizer step."""
         tc = self.cfg.train
+        if self._time_up:
+            return True
         if tc.max_iterations is not None:
             return pos.step >= tc.max_iterations
         return pos.epoch >= tc.epochs
+
+    def _check_clock(self, step: int) -> None:
+        """Latch ``train.max_minutes`` once per optimizer step; rank 0's clock decides, so DDP ranks stop together."""
+        budget = self.cfg.train.max_minutes
+        if budget is None or self._time_up:
+            return
+        up = int(_now() - self._clock_start >= 60.0 * budget)
+        self._time_up = bool(broadcast_ints([up] if self.dist.is_main else None, 1, self.dist)[0])
+        if self._time_up:
+            self.info(f"train.max_minutes={budget:g} reached at step {step}: saving checkpoints/last")
 
     def train_epoch(self, train_ds: SeededDataset, pos: _Position) -> bool:
         """Train from ``pos`` to the end of its epoch, or to ``max_iterations`` mid-epoch; returns True when done."""
@@ -663,6 +677,7 @@ class Trainer:
             self.optimizer_step(pos)
             self.window.add(group)
             group = {}
+            self._check_clock(pos.step)
             if pos.step % tc.log_every == 0:
                 self._log_window(pos.step, pos.epoch)
             if pos.batch == n_total:
@@ -773,7 +788,10 @@ def learning_rate(tc: Any, step: int, epoch: int) -> float:
     return float(lr)
 
 
-RESUME_MAY_CHANGE = ("train.epochs", "train.max_iterations", "train.log_every", "train.val_every",
+_now = time.monotonic  # the clock of train.max_minutes (tests replace it)
+
+
+RESUME_MAY_CHANGE = ("train.epochs", "train.max_iterations", "train.max_minutes", "train.log_every", "train.val_every",
                      "train.checkpoint_every", "train.max_val_pairs", "train.keep_epoch_checkpoints", "train.device",
                      "data.num_workers", "data.root")
 

@@ -15,7 +15,7 @@
 #   CONFIG   training config (default: the one stored in INIT); overrides in EXTRA (space-separated key=value)
 #   MINUTES  training budget (default 5); the whole call is ~2 min of data, the budget, ~1 min of start and export
 #   DEVICE   cuda (default) | cpu;  WORKERS data-loader and render processes (default nproc)
-#   QUICK=1  a few rooms and one minute, to try the script on a CPU machine:
+#   QUICK=1  two small rooms instead of the preset, to try the script on a CPU machine:
 #              DEVICE=cpu QUICK=1 MINUTES=0.5 bash benchmarks/gpu_train.sh
 # Returned under $OUT (at most 8 files come back): weights.safetensors (fp16 export of the average, or of the
 # weights without one), metrics.csv, config.yaml, train.log, data.log, environment.txt.
@@ -67,4 +67,4 @@ LAST="$WORK/run/checkpoints/last"
 WEIGHTS="$LAST/ema.safetensors"; [ -f "$WEIGHTS" ] || WEIGHTS="$LAST/model.safetensors"
 fsi2p export --checkpoint "$WEIGHTS" --out "$RESULTS/weights.safetensors" --half > /dev/null
 cp "$WORK/run/metrics.csv" "$WORK/run/config.yaml" "$RESULTS/"
-log "done: $RESULTS ($(python3 -c "import json; print(json.load(open('$LAST/state.json'))['progress']['step'])") steps)"
+log "done: $RESULTS"  # train.log's last lines above give the step it stopped at

@@ -1,0 +1,219 @@
+"""The recipe screen (issue 13, item 2): `baseline-cpu-small` from scratch against one switch at a time, side by side
+on the same data, data order (``train.seed``) and step count, two seeds each. Writes JSON + Markdown.
+
+    # one (variant, seed) per call; two calls side by side on a 2-core machine (one thread each)
+    OMP_NUM_THREADS=1 python benchmarks/screen.py train --variant base --seed 1 --data data/seen --runs runs/screen
+    python benchmarks/screen.py report --runs runs/screen --out benchmarks/results/screen/screen-1500 \
+        --previous benchmarks/results/screen/screen-1500.json
+
+``train`` trains ``RUNS/VARIANT-sSEED`` for ``--steps`` optimizer steps (``--resume`` where a checkpoint exists, so a
+stopped call continues exactly) and then evaluates it on the validation split with the quick check (poselib, one
+RANSAC seed, 8 px at 640 width). ``report`` reads every finished run under ``--runs`` and, with ``--previous``, keeps the
+rows of an earlier report whose run folders are gone (runs are kept outside the repository; the report is not), so
+the screen can be filled in over several sittings. Judged as the issue asks: training fine recall and coarse loss
+(mean of the logged windows in the last ``--window`` steps), the trainer's validation losses, and the validation
+split's IR / PIR / FMR / RR, each variant against ``base`` at the same seed (paired differences, mean ± sd).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+# Each variant is `baseline-cpu-small` plus these overrides; `base` is the config as shipped (scaled pixel radii,
+# greyscale, 8000-point subsets, coarse negatives by overlap, lr 1e-4 with StepLR per epoch, 256 fine samples).
+VARIANTS: dict[str, list[str]] = {
+    "base": [],
+    "unscaled-radii": ["data.pixel_reference_width=null"],      # (1) the pixel radii as numbers at 256 px
+    "dense-30k": ["data.train_max_points=30000", "data.test_max_points=30000"],   # (2) the reference's subset size
+    "ref-negatives": ["model.loss.reference_overlap_bug=true"],  # (3) the reference code's coarse negatives
+    "lr3e-4": ["train.lr=3e-4", "train.warmup_iterations=100", "train.lr_schedule=iteration",
+               "train.lr_step=1000"],                           # (4) a higher lr, warm-up, per-step decay
+    "lr1e-3": ["train.lr=1e-3", "train.warmup_iterations=100", "train.lr_schedule=iteration",
+               "train.lr_step=1000"],
+    "rgb": ["data.grayscale=false", "model.backbone.image_in_channels=3"],   # (5) colour input
+    # the recipe the shipped models were trained with (docs/training.md): (2) + (5) + per-step decay, 1024 samples
+    "recipe": ["data.grayscale=false", "model.backbone.image_in_channels=3", "train.lr_schedule=iteration",
+               "train.lr_step=1000", "model.loss.fine.max_samples=1024", "data.train_max_points=30000",
+               "data.test_max_points=30000"],
+}
+COMMON = ["train.checkpoint_every=250", "train.log_every=20", "train.keep_epoch_checkpoints=false"]
+QUICK_EVAL = ["--pnp", "poselib", "eval.reprojection_error=20"]
+EVAL_DIR = "eval-val-quick"
+
+
+def run_name(variant: str, seed: int) -> str:
+    return f"{variant}-s{seed}"
+
+
+def fsi2p(*args: str) -> None:
+    """The `fsi2p` command of this interpreter's environment; a failure stops the screen with its exit status."""
+    cmd = [sys.executable, "-c", "import sys; from fsi2p.cli import main; sys.exit(main(sys.argv[1:]))", *args]
+    res = subprocess.run(cmd)
+    if res.returncode != 0:
+        raise SystemExit(res.returncode)
+
+
+def train_command(variant: str, seed: int, steps: int, data: Path, run: Path) -> list[str]:
+    """Arguments of `fsi2p train`: a fresh run, or ``--resume`` where the run folder holds a checkpoint."""
+    if (run / "checkpoints" / "last").is_dir():
+        return ["train", "--resume", "--out", str(run)]
+    return ["train", "--config", "baseline-cpu-small", "--data", str(data), "--out", str(run),
+            f"train.seed={seed}", f"train.max_iterations={steps}", *COMMON, *VARIANTS[variant]]
+
+
+def last_step(run: Path) -> int:
+    state = run / "checkpoints" / "last" / "state.json"
+    if not state.is_file():
+        return 0
+    return int(json.loads(state.read_text()).get("progress", {}).get("step", 0))
+
+
+def train_one(args: argparse.Namespace) -> int:
+    run = args.runs / run_name(args.variant, args.seed)
+    if last_step(run) < args.steps:
+        fsi2p(*train_command(args.variant, args.seed, args.steps, args.data, run))
+    if not (run / EVAL_DIR / "metrics.json").is_file():
+        fsi2p("eval", "--checkpoint", str(run), "--data", str(args.data), "--split", "val",
+              "--out", str(run / EVAL_DIR), *QUICK_EVAL)
+    return 0
+
+
+def _float(x: Any) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def run_row(run: Path, window: int) -> dict[str, Any]:
+    """One finished run: the last ``window`` steps' training means, the last validation, the val-split check."""
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    train = [r for r in rows if r["split"] == "train"]
+    steps = int(train[-1]["step"])
+    late = [r for r in train if int(r["step"]) > steps - window]
+    val = [r for r in rows if r["split"] == "val"]
+    summary = json.loads((run / EVAL_DIR / "metrics.json").read_text())["summary"]
+    variant, seed = run.name.rsplit("-s", 1)
+    return {
+        "run": run.name, "variant": variant, "seed": int(seed), "steps": steps,
+        "sec_per_iter": statistics.median(_float(r["sec_per_iter"]) for r in train),
+        "train_fine_recall": statistics.fmean(_float(r["fine_recall"]) for r in late),
+        "train_coarse_loss": statistics.fmean(_float(r["coarse_loss"]) for r in late),
+        "val_coarse_loss": _float(val[-1]["coarse_loss"]) if val else math.nan,
+        "val_fine_recall": _float(val[-1]["fine_recall"]) if val else math.nan,
+        "val_ir": summary["mean"]["ir"], "val_fmr": summary["mean"]["fmr"], "val_rr": summary["mean"]["rr"],
+        "val_pir": (summary.get("coarse_pir") or {}).get("mean", math.nan),
+        "val_pairs": summary["mean"]["num_pairs"],
+    }
+
+
+# (key, heading, scale, digits)
+COLUMNS = [("train_fine_recall", "train fine recall", 1, 4), ("train_coarse_loss", "train coarse loss", 1, 4),
+           ("val_coarse_loss", "val coarse loss", 1, 4), ("val_fine_recall", "val fine recall", 1, 4),
+           ("val_ir", "val IR %", 100, 1), ("val_pir", "val PIR %", 100, 1), ("val_fmr", "val FMR %", 100, 1),
+           ("val_rr", "val RR %", 100, 1)]
+
+
+def _mean_sd(xs: list[float]) -> tuple[float, float]:
+    xs = [x for x in xs if math.isfinite(x)]
+    if not xs:
+        return math.nan, math.nan
+    return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else math.nan)
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per variant: seeds, mean ± sd of every column, and the paired difference to ``base`` at the same seed."""
+    base = {r["seed"]: r for r in rows if r["variant"] == "base"}
+    out = []
+    for variant in [v for v in VARIANTS if any(r["variant"] == v for r in rows)]:
+        mine = sorted((r for r in rows if r["variant"] == variant), key=lambda r: r["seed"])
+        entry: dict[str, Any] = {"variant": variant, "seeds": [r["seed"] for r in mine],
+                                 "sec_per_iter": _mean_sd([r["sec_per_iter"] for r in mine])}
+        for key, *_ in COLUMNS:
+            entry[key] = _mean_sd([r[key] for r in mine])
+            entry["delta_" + key] = _mean_sd([r[key] - base[r["seed"]][key] for r in mine if r["seed"] in base])
+        out.append(entry)
+    return out
+
+
+def _fmt(pair: tuple[float, float], scale: float, digits: int, sign: bool = False) -> str:
+    m, s = pair
+    if not math.isfinite(m):
+        return "–"
+    text = f"{m * scale:+.{digits}f}" if sign else f"{m * scale:.{digits}f}"
+    return text + (f" ± {s * scale:.{digits}f}" if math.isfinite(s) else "")
+
+
+def markdown(rows: list[dict[str, Any]], summary: list[dict[str, Any]], command: str, window: int) -> str:
+    head = "| " + " | ".join(h for _, h, *_ in COLUMNS) + " |"
+    rule = "|---" * (len(COLUMNS) + 3) + "|"
+    lines = [f"`{command}`", "", f"Every run: `baseline-cpu-small` from scratch plus the variant's overrides "
+             f"(benchmarks/screen.py); training means over the last {window} steps; the trainer's last validation "
+             "(24 pairs); the validation split with the quick check (poselib, 1 RANSAC seed, 8 px at 640).", "",
+             "Per run:", "", "| run | steps | s/iter |" + head[1:], rule]
+    for r in sorted(rows, key=lambda r: (list(VARIANTS).index(r["variant"]), r["seed"])):
+        cells = [_fmt((r[k], math.nan), sc, d) for k, _, sc, d in COLUMNS]
+        lines.append(f"| {r['run']} | {r['steps']} | {r['sec_per_iter']:.2f} | " + " | ".join(cells) + " |")
+    lines += ["", "Per variant, mean ± sd over seeds, and below each the paired difference to `base` (same seed):", "",
+              "| variant | seeds | s/iter |" + head[1:], rule]
+    for e in summary:
+        cells = [_fmt(e[k], sc, d) for k, _, sc, d in COLUMNS]
+        seeds = ", ".join(str(s) for s in e["seeds"])
+        lines.append(f"| {e['variant']} | {seeds} | {_fmt(e['sec_per_iter'], 1, 2)} | " + " | ".join(cells) + " |")
+        if e["variant"] != "base":
+            deltas = [_fmt(e["delta_" + k], sc, d, sign=True) for k, _, sc, d in COLUMNS]
+            lines.append("| Δ vs base | | | " + " | ".join(deltas) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def report(args: argparse.Namespace, argv: list[str] | None) -> int:
+    found = {}
+    if args.previous is not None and args.previous.is_file():
+        found = {r["run"]: r for r in json.loads(args.previous.read_text())["rows"]}
+    for run in sorted(p for p in args.runs.glob("*-s*") if (p / EVAL_DIR / "metrics.json").is_file()):
+        found[run.name] = run_row(run, args.window)
+    if not found:
+        print(f"screen: no finished runs in {args.runs}", file=sys.stderr)
+        return 2
+    rows = list(found.values())
+    summary = summarise(rows)
+    command = "python benchmarks/screen.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps({"command": command, "window": args.window, "rows": rows,
+                                                         "summary": summary}, indent=1) + "\n")
+    text = markdown(rows, summary, command, args.window)
+    args.out.with_suffix(".md").write_text(text)
+    print(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    tr = sub.add_parser("train", help="train and check one (variant, seed)")
+    tr.add_argument("--variant", required=True, choices=list(VARIANTS))
+    tr.add_argument("--seed", type=int, required=True)
+    tr.add_argument("--steps", type=int, default=1500)
+    tr.add_argument("--data", type=Path, required=True)
+    tr.add_argument("--runs", type=Path, required=True)
+    rp = sub.add_parser("report", help="table of the finished runs")
+    rp.add_argument("--runs", type=Path, required=True)
+    rp.add_argument("--out", type=Path, required=True, help="output path without suffix (.json and .md are written)")
+    rp.add_argument("--previous", type=Path, default=None, help="an earlier report whose rows are kept")
+    rp.add_argument("--window", type=int, default=250)
+    args = ap.parse_args(argv)
+    if args.cmd == "train":
+        return train_one(args)
+    return report(args, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,76 @@
+"""benchmarks/screen.py: every variant is a valid one-switch change of `baseline-cpu-small`, a stopped run resumes,
+and the report pairs each variant with `base` at the same seed and keeps an earlier report's rows."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bench_scripts import load_benchmark
+from fsi2p.config import apply_overrides, get_value, load_config, validate_config
+
+SC = load_benchmark("screen")
+
+
+@pytest.mark.parametrize("variant", list(SC.VARIANTS))
+def test_every_variant_is_a_valid_config(variant):
+    base = load_config("baseline-cpu-small")
+    cfg = apply_overrides(base, SC.COMMON + SC.VARIANTS[variant])
+    validate_config(cfg)
+    changed = [item.split("=", 1)[0] for item in SC.VARIANTS[variant]]
+    assert all(get_value(cfg, k) != get_value(base, k) for k in changed), "an override that changes nothing"
+
+
+def test_fresh_run_then_resume(tmp_path):
+    run = tmp_path / "rgb-s2"
+    cmd = SC.train_command("rgb", 2, 1500, Path("data/seen"), run)
+    assert cmd[:3] == ["train", "--config", "baseline-cpu-small"]
+    assert "train.seed=2" in cmd and "train.max_iterations=1500" in cmd and "data.grayscale=false" in cmd
+    (run / "checkpoints" / "last").mkdir(parents=True)
+    (run / "checkpoints" / "last" / "state.json").write_text(json.dumps({"progress": {"step": 750}}))
+    assert SC.train_command("rgb", 2, 1500, Path("data/seen"), run) == ["train", "--resume", "--out", str(run)]
+    assert SC.last_step(run) == 750
+
+
+def _run(root: Path, name: str, recall: float, ir: float) -> None:
+    run = root / name
+    (run / SC.EVAL_DIR).mkdir(parents=True)
+    head = "split,step,epoch,lr,sec_per_iter,loss,coarse_loss,fine_loss,fine_recall"
+    rows = [f"train,{s},1,1e-4,1.5,2.0,0.8,1.2,{recall if s > 1250 else 0.0}" for s in range(20, 1501, 20)]
+    (run / "metrics.csv").write_text("\n".join([head, *rows, "val,1500,4,1e-4,,2.0,0.85,1.15,0.05"]) + "\n")
+    summary = {"mean": {"ir": ir, "fmr": 0.5, "rr": 0.1, "num_pairs": 143}, "coarse_pir": {"mean": 0.4}}
+    (run / SC.EVAL_DIR / "metrics.json").write_text(json.dumps({"summary": summary}))
+
+
+def test_report_pairs_variants_with_base_and_keeps_earlier_rows(tmp_path):
+    runs = tmp_path / "runs"
+    _run(runs, "base-s1", 0.02, 0.10)
+    _run(runs, "base-s2", 0.04, 0.12)
+    _run(runs, "rgb-s1", 0.03, 0.15)
+    out = tmp_path / "screen"
+    assert SC.main(["report", "--runs", str(runs), "--out", str(out)]) == 0
+    # the second sitting: rgb-s1's folder is gone, rgb-s2 is new; rgb-s1 comes from the earlier report
+    first = out.with_suffix(".json")
+    _run(tmp_path / "later", "rgb-s2", 0.06, 0.20)
+    for name in ("base-s1", "base-s2"):
+        _run(tmp_path / "later", name, *(0.02, 0.10) if name == "base-s1" else (0.04, 0.12))
+    assert SC.main(["report", "--runs", str(tmp_path / "later"), "--out", str(tmp_path / "screen2"),
+                    "--previous", str(first)]) == 0
+    data = json.loads((tmp_path / "screen2.json").read_text())
+    assert sorted(r["run"] for r in data["rows"]) == ["base-s1", "base-s2", "rgb-s1", "rgb-s2"]
+    rgb = next(e for e in data["summary"] if e["variant"] == "rgb")
+    assert rgb["seeds"] == [1, 2]
+    assert rgb["train_fine_recall"][0] == pytest.approx(0.045)          # windows after step 1250 only
+    assert rgb["delta_train_fine_recall"][0] == pytest.approx(0.015)    # (+0.01, +0.02)
+    assert rgb["delta_val_ir"][0] == pytest.approx(0.065)               # (+0.05, +0.08)
+    assert rgb["delta_val_ir"][1] == pytest.approx(0.0212132, abs=1e-6)
+    md = (tmp_path / "screen2.md").read_text()
+    assert "| rgb | 1, 2 | 1.50 ± 0.00 |" in md and "| Δ vs base | | | +0.0150 ± 0.0071 |" in md
+
+
+def test_report_without_runs_fails_in_one_line(tmp_path, capsys):
+    assert SC.main(["report", "--runs", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    assert not (tmp_path / "x.json").exists()

@@ -27,8 +27,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-# Each variant is `baseline-cpu-small` plus these overrides; `base` is the config as shipped (scaled pixel radii,
-# greyscale, 8000-point subsets, coarse negatives by overlap, lr 1e-4 with StepLR per epoch, 256 fine samples).
+# Each variant is `baseline-cpu-small` plus SCREEN_BASE plus these overrides. `base` is baseline-cpu-small as the
+# screen found it (scaled pixel radii, greyscale, 8000-point subsets, coarse negatives by overlap, lr 1e-4 with StepLR
+# per epoch, 256 fine samples); SCREEN_BASE pins what the screen has since changed in the config (RGB became the
+# default), so every run of the screen stays comparable with the ones before.
+SCREEN_BASE = ["data.grayscale=true", "model.backbone.image_in_channels=1"]
 VARIANTS: dict[str, list[str]] = {
     "base": [],
     "unscaled-radii": ["data.pixel_reference_width=null"],      # (1) the pixel radii as numbers at 256 px
@@ -66,7 +69,7 @@ def train_command(variant: str, seed: int, steps: int, data: Path, run: Path) ->
     if (run / "checkpoints" / "last").is_dir():
         return ["train", "--resume", "--out", str(run)]
     return ["train", "--config", "baseline-cpu-small", "--data", str(data), "--out", str(run),
-            f"train.seed={seed}", f"train.max_iterations={steps}", *COMMON, *VARIANTS[variant]]
+            f"train.seed={seed}", f"train.max_iterations={steps}", *SCREEN_BASE, *COMMON, *VARIANTS[variant]]
 
 
 def last_step(run: Path) -> int:

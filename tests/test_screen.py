@@ -16,8 +16,9 @@ SC = load_benchmark("screen")
 
 @pytest.mark.parametrize("variant", list(SC.VARIANTS))
 def test_every_variant_is_a_valid_config(variant):
-    base = load_config("baseline-cpu-small")
-    cfg = apply_overrides(base, SC.COMMON + SC.VARIANTS[variant])
+    base = apply_overrides(load_config("baseline-cpu-small"), SC.SCREEN_BASE + SC.COMMON)
+    assert base.data.grayscale and base.model.backbone.image_in_channels == 1   # the screen's base stays grey
+    cfg = apply_overrides(base, SC.VARIANTS[variant])
     validate_config(cfg)
     changed = [item.split("=", 1)[0] for item in SC.VARIANTS[variant]]
     assert all(get_value(cfg, k) != get_value(base, k) for k in changed), "an override that changes nothing"

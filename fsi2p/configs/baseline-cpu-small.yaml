@@ -5,6 +5,7 @@ inherit: baseline-7scenes
 name: baseline-cpu-small
 data:
   image_size: [192, 256]
+  grayscale: false           # RGB (the reference is grey): ahead on every measure, 2 seeds (docs/results.md, the recipe screen)
   train_max_points: 8000
   test_max_points: 8000
   overlap_threshold: 0.3
@@ -12,6 +13,7 @@ data:
   num_workers: 1
 model:
   backbone:
+    image_in_channels: 3
     image_base_channels: 32   # 1/8 map: 128 channels
     image_out_channels: 64
     point_init_channels: 32   # coarse: 512 channels

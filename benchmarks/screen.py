@@ -27,25 +27,28 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from runs_table import _float, script_command, write_table
+
+from fsi2p.engine.checkpoint import find_last_checkpoint, read_state
+
 # Each variant is `baseline-cpu-small` plus SCREEN_BASE plus these overrides. `base` is baseline-cpu-small as the
 # screen found it (scaled pixel radii, greyscale, 8000-point subsets, coarse negatives by overlap, lr 1e-4 with StepLR
 # per epoch, 256 fine samples); SCREEN_BASE pins what the screen has since changed in the config (RGB became the
 # default), so every run of the screen stays comparable with the ones before.
 SCREEN_BASE = ["data.grayscale=true", "model.backbone.image_in_channels=1"]
+DENSE = ["data.train_max_points=30000", "data.test_max_points=30000"]     # the reference's subset size
+RGB = ["data.grayscale=false", "model.backbone.image_in_channels=3"]
+PER_STEP_DECAY = ["train.lr_schedule=iteration", "train.lr_step=1000"]    # x0.95 per 1000 steps
 VARIANTS: dict[str, list[str]] = {
     "base": [],
     "unscaled-radii": ["data.pixel_reference_width=null"],      # (1) the pixel radii as numbers at 256 px
-    "dense-30k": ["data.train_max_points=30000", "data.test_max_points=30000"],   # (2) the reference's subset size
+    "dense-30k": DENSE,                                          # (2)
     "ref-negatives": ["model.loss.reference_overlap_bug=true"],  # (3) the reference code's coarse negatives
-    "lr3e-4": ["train.lr=3e-4", "train.warmup_iterations=100", "train.lr_schedule=iteration",
-               "train.lr_step=1000"],                           # (4) a higher lr, warm-up, per-step decay
-    "lr1e-3": ["train.lr=1e-3", "train.warmup_iterations=100", "train.lr_schedule=iteration",
-               "train.lr_step=1000"],
-    "rgb": ["data.grayscale=false", "model.backbone.image_in_channels=3"],   # (5) colour input
+    "lr3e-4": ["train.lr=3e-4", "train.warmup_iterations=100", *PER_STEP_DECAY],   # (4) with a warm-up
+    "lr1e-3": ["train.lr=1e-3", "train.warmup_iterations=100", *PER_STEP_DECAY],
+    "rgb": RGB,                                                  # (5) colour input
     # the recipe the shipped models were trained with (docs/training.md): (2) + (5) + per-step decay, 1024 samples
-    "recipe": ["data.grayscale=false", "model.backbone.image_in_channels=3", "train.lr_schedule=iteration",
-               "train.lr_step=1000", "model.loss.fine.max_samples=1024", "data.train_max_points=30000",
-               "data.test_max_points=30000"],
+    "recipe": [*RGB, *PER_STEP_DECAY, "model.loss.fine.max_samples=1024", *DENSE],
 }
 COMMON = ["train.checkpoint_every=250", "train.log_every=20", "train.keep_epoch_checkpoints=false"]
 QUICK_EVAL = ["--pnp", "poselib", "eval.reprojection_error=20"]
@@ -66,17 +69,15 @@ def fsi2p(*args: str) -> None:
 
 def train_command(variant: str, seed: int, steps: int, data: Path, run: Path) -> list[str]:
     """Arguments of `fsi2p train`: a fresh run, or ``--resume`` where the run folder holds a checkpoint."""
-    if (run / "checkpoints" / "last").is_dir():
+    if find_last_checkpoint(run) is not None:
         return ["train", "--resume", "--out", str(run)]
     return ["train", "--config", "baseline-cpu-small", "--data", str(data), "--out", str(run),
             f"train.seed={seed}", f"train.max_iterations={steps}", *SCREEN_BASE, *COMMON, *VARIANTS[variant]]
 
 
 def last_step(run: Path) -> int:
-    state = run / "checkpoints" / "last" / "state.json"
-    if not state.is_file():
-        return 0
-    return int(json.loads(state.read_text()).get("progress", {}).get("step", 0))
+    last = find_last_checkpoint(run)
+    return 0 if last is None else int(read_state(last)["progress"].get("step", 0))
 
 
 def train_one(args: argparse.Namespace) -> int:
@@ -87,13 +88,6 @@ def train_one(args: argparse.Namespace) -> int:
         fsi2p("eval", "--checkpoint", str(run), "--data", str(args.data), "--split", "val",
               "--out", str(run / EVAL_DIR), *QUICK_EVAL)
     return 0
-
-
-def _float(x: Any) -> float:
-    try:
-        return float(x)
-    except (TypeError, ValueError):
-        return math.nan
 
 
 def run_row(run: Path, window: int) -> dict[str, Any]:
@@ -188,13 +182,9 @@ def report(args: argparse.Namespace, argv: list[str] | None) -> int:
         return 2
     rows = list(found.values())
     summary = summarise(rows)
-    command = "python benchmarks/screen.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps({"command": command, "window": args.window, "rows": rows,
-                                                         "summary": summary}, indent=1) + "\n")
-    text = markdown(rows, summary, command, args.window)
-    args.out.with_suffix(".md").write_text(text)
-    print(text)
+    command = script_command("screen.py", argv)
+    write_table(args.out, {"command": command, "window": args.window, "rows": rows, "summary": summary},
+                markdown(rows, summary, command, args.window))
     return 0
 
 

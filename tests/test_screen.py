@@ -10,6 +10,7 @@ import pytest
 
 from bench_scripts import load_benchmark
 from fsi2p.config import apply_overrides, get_value, load_config, validate_config
+from fsi2p.engine.checkpoint import STATE_FORMAT
 
 SC = load_benchmark("screen")
 
@@ -30,7 +31,8 @@ def test_fresh_run_then_resume(tmp_path):
     assert cmd[:3] == ["train", "--config", "baseline-cpu-small"]
     assert "train.seed=2" in cmd and "train.max_iterations=1500" in cmd and "data.grayscale=false" in cmd
     (run / "checkpoints" / "last").mkdir(parents=True)
-    (run / "checkpoints" / "last" / "state.json").write_text(json.dumps({"progress": {"step": 750}}))
+    state = {"format": STATE_FORMAT, "progress": {"step": 750}}
+    (run / "checkpoints" / "last" / "state.json").write_text(json.dumps(state))
     assert SC.train_command("rgb", 2, 1500, Path("data/seen"), run) == ["train", "--resume", "--out", str(run)]
     assert SC.last_step(run) == 750
 

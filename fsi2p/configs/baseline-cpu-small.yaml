@@ -6,7 +6,7 @@ name: baseline-cpu-small
 data:
   image_size: [192, 256]
   grayscale: false           # RGB (the reference is grey): ahead on every measure, 2 seeds (docs/results.md, the recipe screen)
-  train_max_points: 8000
+  train_max_points: 8000     # 30000 is ahead at equal steps but 2.7x per step: behind at equal CPU time (the screen)
   test_max_points: 8000
   overlap_threshold: 0.3
   voxel_size: 0.025           # stages: raw subset, 0.05, 0.1, 0.2 m (as the paper)

@@ -50,6 +50,8 @@ VARIANTS: dict[str, list[str]] = {
     # the recipe the shipped models were trained with (docs/training.md): (2) + (5) + per-step decay, 1024 samples
     "recipe": [*RGB, *PER_STEP_DECAY, "model.loss.fine.max_samples=1024", *DENSE],
 }
+# A combination is also read against its best single switch, at the same seed (is it ahead of what is adopted?).
+ALSO_AGAINST: dict[str, str] = {"recipe": "rgb"}
 COMMON = ["train.checkpoint_every=250", "train.log_every=20", "train.keep_epoch_checkpoints=false"]
 QUICK_EVAL = ["--pnp", "poselib", "eval.reprojection_error=20"]
 EVAL_DIR = "eval-val-quick"
@@ -126,17 +128,29 @@ def _mean_sd(xs: list[float]) -> tuple[float, float]:
     return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else math.nan)
 
 
+def _paired(mine: list[dict[str, Any]], ref: dict[int, dict[str, Any]], key: str) -> tuple[float, float]:
+    """Mean ± sd of ``key``'s differences to the reference run of the same seed (seeds without one are left out)."""
+    return _mean_sd([r[key] - ref[r["seed"]][key] for r in mine if r["seed"] in ref])
+
+
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per variant: seeds, mean ± sd of every column, and the paired difference to ``base`` at the same seed."""
-    base = {r["seed"]: r for r in rows if r["variant"] == "base"}
+    """Per variant: seeds, mean ± sd of every column, and the paired difference to ``base`` at the same seed
+    (``delta_<key>``); a variant of ALSO_AGAINST also gets its paired difference to that variant
+    (``against`` and ``delta_against_<key>``)."""
+    by_variant = {v: {r["seed"]: r for r in rows if r["variant"] == v} for v in VARIANTS}
     out = []
-    for variant in [v for v in VARIANTS if any(r["variant"] == v for r in rows)]:
-        mine = sorted((r for r in rows if r["variant"] == variant), key=lambda r: r["seed"])
+    for variant in [v for v in VARIANTS if by_variant[v]]:
+        mine = [by_variant[variant][s] for s in sorted(by_variant[variant])]
         entry: dict[str, Any] = {"variant": variant, "seeds": [r["seed"] for r in mine],
                                  "sec_per_iter": _mean_sd([r["sec_per_iter"] for r in mine])}
+        other = ALSO_AGAINST.get(variant)
+        if other is not None:
+            entry["against"] = other
         for key, *_ in COLUMNS:
             entry[key] = _mean_sd([r[key] for r in mine])
-            entry["delta_" + key] = _mean_sd([r[key] - base[r["seed"]][key] for r in mine if r["seed"] in base])
+            entry["delta_" + key] = _paired(mine, by_variant["base"], key)
+            if other is not None:
+                entry["delta_against_" + key] = _paired(mine, by_variant[other], key)
         out.append(entry)
     return out
 
@@ -159,7 +173,8 @@ def markdown(rows: list[dict[str, Any]], summary: list[dict[str, Any]], command:
     for r in sorted(rows, key=lambda r: (list(VARIANTS).index(r["variant"]), r["seed"])):
         cells = [_fmt((r[k], math.nan), sc, d) for k, _, sc, d in COLUMNS]
         lines.append(f"| {r['run']} | {r['steps']} | {r['sec_per_iter']:.2f} | " + " | ".join(cells) + " |")
-    lines += ["", "Per variant, mean ± sd over seeds, and below each the paired difference to `base` (same seed):", "",
+    lines += ["", "Per variant, mean ± sd over seeds, and below each the paired difference to `base` (same seed; a "
+              "combination also to its best single switch):", "",
               "| variant | seeds | s/iter |" + head[1:], rule]
     for e in summary:
         cells = [_fmt(e[k], sc, d) for k, _, sc, d in COLUMNS]
@@ -168,6 +183,9 @@ def markdown(rows: list[dict[str, Any]], summary: list[dict[str, Any]], command:
         if e["variant"] != "base":
             deltas = [_fmt(e["delta_" + k], sc, d, sign=True) for k, _, sc, d in COLUMNS]
             lines.append("| Δ vs base | | | " + " | ".join(deltas) + " |")
+        if "against" in e:
+            deltas = [_fmt(e["delta_against_" + k], sc, d, sign=True) for k, _, sc, d in COLUMNS]
+            lines.append(f"| Δ vs {e['against']} | | | " + " | ".join(deltas) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -73,6 +73,23 @@ def test_report_pairs_variants_with_base_and_keeps_earlier_rows(tmp_path):
     assert "| rgb | 1, 2 | 1.50 ± 0.00 |" in md and "| Δ vs base | | | +0.0150 ± 0.0071 |" in md
 
 
+def test_report_reads_a_combination_against_its_best_single_switch(tmp_path):
+    runs = tmp_path / "runs"
+    for name, recall, ir in [("base-s1", 0.02, 0.10), ("base-s2", 0.04, 0.12), ("rgb-s1", 0.03, 0.15),
+                             ("rgb-s2", 0.06, 0.20), ("recipe-s1", 0.05, 0.14), ("recipe-s2", 0.07, 0.24)]:
+        _run(runs, name, recall, ir)
+    assert SC.main(["report", "--runs", str(runs), "--out", str(tmp_path / "screen")]) == 0
+    summary = {e["variant"]: e for e in json.loads((tmp_path / "screen.json").read_text())["summary"]}
+    recipe = summary["recipe"]
+    assert recipe["against"] == "rgb" and "against" not in summary["rgb"]
+    assert recipe["delta_train_fine_recall"][0] == pytest.approx(0.03)           # (+0.03, +0.03) vs base
+    assert recipe["delta_against_train_fine_recall"][0] == pytest.approx(0.015)  # (+0.02, +0.01) vs rgb
+    assert recipe["delta_against_val_ir"][0] == pytest.approx(0.015)             # (−0.01, +0.04)
+    md = (tmp_path / "screen.md").read_text()
+    assert "| Δ vs rgb | | | +0.0150 ± 0.0071 |" in md
+    assert md.count("| Δ vs rgb |") == 1
+
+
 def test_report_without_runs_fails_in_one_line(tmp_path, capsys):
     assert SC.main(["report", "--runs", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
     assert capsys.readouterr().err.count("\n") == 1

@@ -12,7 +12,8 @@ RANSAC seed, 8 px at 640 width). ``report`` reads every finished run under ``--r
 rows of an earlier report whose run folders are gone (runs are kept outside the repository; the report is not), so
 the screen can be filled in over several sittings. Judged as the issue asks: training fine recall and coarse loss
 (mean of the logged windows in the last ``--window`` steps), the trainer's validation losses, and the validation
-split's IR / PIR / FMR / RR, each variant against ``base`` at the same seed (paired differences, mean ± sd).
+split's IR / PIR / FMR / RR, each variant against ``base`` at the same seed (paired differences, mean ± sd); and,
+since a switch may change the cost per step, the training fine recall at equal CPU time (``add_equal_time``).
 """
 
 from __future__ import annotations
@@ -111,11 +112,31 @@ def run_row(run: Path, window: int) -> dict[str, Any]:
         "val_ir": summary["mean"]["ir"], "val_fmr": summary["mean"]["fmr"], "val_rr": summary["mean"]["rr"],
         "val_pir": (summary.get("coarse_pir") or {}).get("mean", math.nan),
         "val_pairs": summary["mean"]["num_pairs"],
+        "fine_recall_curve": [[int(r["step"]), _float(r["fine_recall"])] for r in train],
     }
 
 
+def add_equal_time(rows: list[dict[str, Any]], window: int) -> None:
+    """Per run, ``train_fine_recall_equal_time``: its training fine recall when it has spent the step time ``base``
+    spent at the same seed (median s/iter x steps), averaged over the same share of its steps as ``base``'s window
+    (a run costing 2.7x per step is read at step ~560 of 1500, over steps ~467-560; a cheaper one at its last step).
+    nan without ``base`` or a curve (rows of old reports)."""
+    base = {r["seed"]: r for r in rows if r["variant"] == "base"}
+    for r in rows:
+        b, curve = base.get(r["seed"]), r.get("fine_recall_curve")
+        if b is None or not curve:
+            r["train_fine_recall_equal_time"] = math.nan
+            continue
+        end = min(r["steps"], b["sec_per_iter"] * b["steps"] / r["sec_per_iter"])
+        start = end * (1 - window / b["steps"])
+        late = [fr for step, fr in curve if start < step <= end]
+        r["train_fine_recall_equal_time"] = statistics.fmean(late) if late else math.nan
+
+
 # (key, heading, scale, digits)
-COLUMNS = [("train_fine_recall", "train fine recall", 1, 4), ("train_coarse_loss", "train coarse loss", 1, 4),
+COLUMNS = [("train_fine_recall", "train fine recall", 1, 4),
+           ("train_fine_recall_equal_time", "train fine recall at base's time", 1, 4),
+           ("train_coarse_loss", "train coarse loss", 1, 4),
            ("val_coarse_loss", "val coarse loss", 1, 4), ("val_fine_recall", "val fine recall", 1, 4),
            ("val_ir", "val IR %", 100, 1), ("val_pir", "val PIR %", 100, 1), ("val_fmr", "val FMR %", 100, 1),
            ("val_rr", "val RR %", 100, 1)]
@@ -199,6 +220,7 @@ def report(args: argparse.Namespace, argv: list[str] | None) -> int:
         print(f"screen: no finished runs in {args.runs}", file=sys.stderr)
         return 2
     rows = list(found.values())
+    add_equal_time(rows, args.window)
     summary = summarise(rows)
     command = script_command("screen.py", argv)
     write_table(args.out, {"command": command, "window": args.window, "rows": rows, "summary": summary},

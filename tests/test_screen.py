@@ -4,6 +4,7 @@ and the report pairs each variant with `base` at the same seed and keeps an earl
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -37,11 +38,12 @@ def test_fresh_run_then_resume(tmp_path):
     assert SC.last_step(run) == 750
 
 
-def _run(root: Path, name: str, recall: float, ir: float) -> None:
+def _run(root: Path, name: str, recall: float, ir: float, sec: float = 1.5, early: float = 0.0) -> None:
+    """A finished run: fine recall ``recall`` after step 1250, ``early`` before, ``sec`` s per step."""
     run = root / name
     (run / SC.EVAL_DIR).mkdir(parents=True)
     head = "split,step,epoch,lr,sec_per_iter,loss,coarse_loss,fine_loss,fine_recall"
-    rows = [f"train,{s},1,1e-4,1.5,2.0,0.8,1.2,{recall if s > 1250 else 0.0}" for s in range(20, 1501, 20)]
+    rows = [f"train,{s},1,1e-4,{sec},2.0,0.8,1.2,{recall if s > 1250 else early}" for s in range(20, 1501, 20)]
     (run / "metrics.csv").write_text("\n".join([head, *rows, "val,1500,4,1e-4,,2.0,0.85,1.15,0.05"]) + "\n")
     summary = {"mean": {"ir": ir, "fmr": 0.5, "rr": 0.1, "num_pairs": 143}, "coarse_pir": {"mean": 0.4}}
     (run / SC.EVAL_DIR / "metrics.json").write_text(json.dumps({"summary": summary}))
@@ -88,6 +90,35 @@ def test_report_reads_a_combination_against_its_best_single_switch(tmp_path):
     md = (tmp_path / "screen.md").read_text()
     assert "| Δ vs rgb | | | +0.0150 ± 0.0071 |" in md
     assert md.count("| Δ vs rgb |") == 1
+
+
+def test_equal_time_reads_a_costlier_run_where_it_had_spent_base_s_time(tmp_path):
+    runs = tmp_path / "runs"
+    _run(runs, "base-s1", 0.10, 0.10)
+    _run(runs, "dense-30k-s1", 0.12, 0.10, sec=3.0, early=0.01)    # twice the cost: base's time = its step 750
+    _run(runs, "rgb-s1", 0.13, 0.10, sec=1.2)                       # cheaper: read at its last step
+    assert SC.main(["report", "--runs", str(runs), "--out", str(tmp_path / "screen")]) == 0
+    rows = {r["run"]: r for r in json.loads((tmp_path / "screen.json").read_text())["rows"]}
+    assert rows["base-s1"]["train_fine_recall_equal_time"] == pytest.approx(0.10)
+    assert rows["dense-30k-s1"]["train_fine_recall_equal_time"] == pytest.approx(0.01)   # steps 625-750
+    assert rows["dense-30k-s1"]["train_fine_recall"] == pytest.approx(0.12)
+    assert rows["rgb-s1"]["train_fine_recall_equal_time"] == pytest.approx(0.13)
+    summary = {e["variant"]: e for e in json.loads((tmp_path / "screen.json").read_text())["summary"]}
+    assert summary["dense-30k"]["delta_train_fine_recall_equal_time"][0] == pytest.approx(-0.09)
+
+
+def test_equal_time_window_is_base_s_share_of_its_steps():
+    curve = [[s, s / 1000] for s in range(20, 1501, 20)]
+    rows = [{"run": "base-s1", "variant": "base", "seed": 1, "steps": 1500, "sec_per_iter": 1.0,
+             "fine_recall_curve": curve},
+            {"run": "dense-30k-s1", "variant": "dense-30k", "seed": 1, "steps": 1500, "sec_per_iter": 2.5,
+             "fine_recall_curve": curve},
+            {"run": "rgb-s2", "variant": "rgb", "seed": 2, "steps": 1500, "sec_per_iter": 1.0,
+             "fine_recall_curve": curve}]
+    SC.add_equal_time(rows, window=250)
+    # dense: base's 1500 s = its step 600; base's window is the last sixth, so steps 500 < s <= 600
+    assert rows[1]["train_fine_recall_equal_time"] == pytest.approx(sum(range(520, 601, 20)) / 5 / 1000)
+    assert math.isnan(rows[2]["train_fine_recall_equal_time"])        # no base at seed 2
 
 
 def test_report_without_runs_fails_in_one_line(tmp_path, capsys):

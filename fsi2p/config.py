@@ -188,6 +188,9 @@ class InteractionConfig:
     mlp_ratio: float = 0.0  # Sweep block's MLP branch (0 = none, VMamba v0)
     heads: int = 4  # attention heads of the transformer / swin layer types
     scan_backend: Literal["auto", "ref", "torch", "fused", "chunked", "mamba_ssm"] = "auto"  # fsi2p.models.ssm
+    # every MLayer starts as the identity (Sweep's residual branches end in zero projections; Focus always does):
+    # an FS-I2P model started from a trained baseline (train.init_strict=false) then computes exactly the baseline
+    identity_init: bool = False
 
 
 @dataclass
@@ -235,6 +238,9 @@ class TrainConfig:
     # run at step S with max_iterations=S+N, anneal_iterations=N anneals from where that run stands
     anneal_iterations: int = 0
     init_checkpoint: str | None = None  # fine-tuning: a fresh run starts from these weights (ignored on --resume)
+    # false: the model may have tensors init_checkpoint lacks (they keep their initialisation), e.g. FS-I2P started
+    # from a trained baseline; every tensor of the file must still fit the model
+    init_strict: bool = True
     grad_accumulation: int = 1  # micro-batches per optimizer step (per process)
     grad_clip_norm: float | None = None
     # exponential moving average of the weights (decay per optimizer step, e.g. 0.998 ~ the last 500 steps),

@@ -238,6 +238,32 @@ def test_layer_types_run_forward_backward(layer_type, order):
         assert hi.levels[2][1].sweep.shift == 0  # window 1: o // 2 = 0, nothing to shift
 
 
+@pytest.mark.parametrize("layer_type,order", [("mamba", "paper"), ("mamba", "bidirectional"), ("transformer", "paper"),
+                                              ("swin", "paper")])
+def test_identity_init_starts_every_layer_as_the_identity_and_learns(layer_type, order):
+    torch.manual_seed(0)
+    hi = HierarchicalInteraction(tiny_cfg(depth=2, layer_type=layer_type, token_order=order, identity_init=True),
+                                 SIZES)
+    maps, pts = _inputs()
+    out_maps, level_pcd, _ = hi(maps, pts)
+    for a, b in zip(out_maps, maps):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    for p in level_pcd:  # Σ_u λ_u copy_u with λ = 1/t: the points up to rounding
+        torch.testing.assert_close(p, pts, rtol=0, atol=1e-6)
+    # the zero projections get gradients: one SGD step moves the layers away from the identity
+    opt = torch.optim.SGD(hi.parameters(), lr=0.1)
+    target = [torch.randn_like(m) for m in maps]
+    sum((m - y).square().mean() for m, y in zip(out_maps, target)).backward()
+    opt.step()
+    with torch.no_grad():
+        after, _, _ = hi(maps, pts)
+    assert all((a - b).abs().max() > 1e-4 for a, b in zip(after, maps))
+    # without the switch the same layers are not the identity
+    torch.manual_seed(0)
+    plain, _, _ = HierarchicalInteraction(tiny_cfg(depth=2, layer_type=layer_type, token_order=order), SIZES)(maps, pts)
+    assert all((a - b).abs().max() > 1e-4 for a, b in zip(plain, maps))
+
+
 # ------------------------------------------------------------------------------------------------ assembled model
 @pytest.fixture(scope="module")
 def batch():
@@ -284,6 +310,38 @@ def test_ablation_configs_train_on_the_toy_pair(m, batch):
     for k, n in enumerate(depths.tolist()):
         for i in range(n):
             assert any(name.startswith(f"interaction.levels.{k}.{i}.") for name in used), (k, i)
+
+
+def test_fsi2p_started_from_a_baseline_computes_the_baseline(batch):
+    """FS-I2P (M7: Focus, Sweep, HTS, DLAS) with identity_init, started from a baseline's weights (init_strict off):
+    the baseline's matches and scores exactly, before any training step; without identity_init it differs."""
+    from fsi2p.engine.checkpoint import load_model_state
+
+    torch.manual_seed(0)
+    base = build_model(toy_named_config("ablation-m1")).eval()
+    with torch.no_grad():
+        want = base(batch)
+    state = base.state_dict()
+    outs = {}
+    for identity in (True, False):
+        torch.manual_seed(1)
+        model = build_model(toy_named_config("ablation-m7", interaction__identity_init=identity)).eval()
+        with pytest.raises(FsI2PError, match="missing"):
+            load_model_state(model, state)
+        new = load_model_state(model, state, allow_missing=True)
+        assert new and all(k.startswith("interaction.") for k in new)
+        with torch.no_grad():
+            for head in model.interaction.policy.heads:  # the policy runs two layers per level (eval: argmax)
+                head[-1].bias.copy_(torch.tensor([0, 0, 5.0, 0]))
+            outs[identity] = model(batch)
+    got = outs[True]
+    assert got["level_depths"].tolist() == [2, 2, 2]
+    torch.testing.assert_close(got["similarity"], want["similarity"], rtol=0, atol=1e-5)
+    assert torch.equal(got["coarse_img_idx"], want["coarse_img_idx"])
+    assert torch.equal(got["coarse_pcd_idx"], want["coarse_pcd_idx"])
+    torch.testing.assert_close(got["corr_pixels"], want["corr_pixels"])
+    torch.testing.assert_close(got["corr_scores"], want["corr_scores"], rtol=0, atol=1e-5)
+    assert (outs[False]["similarity"] - want["similarity"]).abs().max() > 1e-3
 
 
 @pytest.mark.parametrize("layer_type", ["transformer", "swin"])

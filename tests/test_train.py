@@ -463,6 +463,33 @@ def test_init_checkpoint_starts_a_fresh_run_from_given_weights(tmp_path):
               data=toy_source(), model_builder=tiny_model)
 
 
+class GrownModel(TinyModel):
+    """TinyModel plus a module the tiny model's checkpoints lack (as FS-I2P's interaction on a baseline)."""
+
+    def __init__(self, model_cfg) -> None:
+        super().__init__(model_cfg)
+        self.added = nn.Linear(model_cfg.transformer.d_model, 2)
+
+
+def test_init_strict_false_starts_a_larger_model_from_a_smaller_ones_weights(tmp_path, capsys):
+    src = train(toy_config(**{"train.max_iterations": 2}), tmp_path / "src", data=toy_source(),
+                model_builder=tiny_model).model.state_dict()
+    cfg = toy_config(**{"train.max_iterations": 1, "train.lr": 1e-12, "train.init_checkpoint": str(tmp_path / "src")})
+    with pytest.raises(FsI2PError, match="missing 2 .*added"):  # strict (the default): the file must fill the model
+        train(cfg, tmp_path / "strict", data=toy_source(), model_builder=GrownModel)
+    capsys.readouterr()
+    grown = train(apply_overrides(cfg, ["train.init_strict=false"]), tmp_path / "grown", data=toy_source(),
+                  model_builder=GrownModel).model.state_dict()
+    assert all(torch.allclose(grown[k], v, atol=1e-9) for k, v in src.items())
+    assert grown["added.weight"].abs().sum() > 0  # the added layer kept its initialisation
+    assert "2 tensors it lacks keep their initialisation (added: 2)" in capsys.readouterr().err
+    # the other way round is still an error: every tensor of the file must fit the model
+    bigger = tmp_path / "grown" / "checkpoints" / "last"
+    with pytest.raises(FsI2PError, match="unexpected 2"):
+        train(apply_overrides(cfg, ["train.init_strict=false", f"train.init_checkpoint={bigger}"]),
+              tmp_path / "shrunk", data=toy_source(), model_builder=tiny_model)
+
+
 def kill_at(step: int):
     """Step callback: SIGKILL this process right after step ``step``'s checkpoint point (the resume test)."""
     def callback(now: int) -> None:

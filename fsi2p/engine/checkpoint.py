@@ -123,21 +123,38 @@ def load_weights(path: str | os.PathLike, device: str | torch.device = "cpu"
     return state, cfg
 
 
-def load_model_state(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
-    """``model.load_state_dict(state)`` with a one-line error naming missing/unexpected keys."""
+def load_model_state(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint",
+                     allow_missing: bool = False) -> list[str]:
+    """``model.load_state_dict(state)`` with a one-line error naming missing/unexpected keys.
+
+    ``allow_missing``: the model may hold tensors ``state`` lacks (modules added to a trained network, e.g. FS-I2P's
+    interaction on a baseline); they keep their initialisation. Every tensor of ``state`` must still fit the model
+    (name and shape), so a file of another architecture still fails. Returns the model's keys left as initialised.
+    """
     missing, unexpected = _key_diff(model.state_dict().keys(), state.keys())
-    if missing or unexpected:
+    if (missing and not allow_missing) or unexpected:
         parts = []
-        if missing:
+        if missing and not allow_missing:
             parts.append(f"missing {len(missing)} (e.g. {', '.join(missing[:3])})")
         if unexpected:
             parts.append(f"unexpected {len(unexpected)} (e.g. {', '.join(unexpected[:3])})")
         raise FsI2PError(f"{source}: weights do not fit this model: {'; '.join(parts)}")
     try:
-        model.load_state_dict(state, strict=True)
+        model.load_state_dict(state, strict=not allow_missing)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()
         raise FsI2PError(f"{source}: weights do not fit this model ({first[-1].strip() if first else exc})") from None
+    return missing
+
+
+def module_counts(keys: list[str], depth: int = 2) -> str:
+    """``"interaction.levels: 261, interaction.policy: 20"``: state-dict keys counted by the first ``depth`` parts of
+    their module's name (the key without its tensor name)."""
+    counts: dict[str, int] = {}
+    for key in keys:
+        prefix = ".".join(key.split(".")[:-1][:depth]) or key
+        counts[prefix] = counts.get(prefix, 0) + 1
+    return ", ".join(f"{k}: {n}" for k, n in counts.items())
 
 
 def _key_diff(have: Any, got: Any) -> tuple[list[str], list[str]]:

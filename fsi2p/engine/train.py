@@ -528,11 +528,13 @@ class Trainer:
         return reduce_sums(sums, counts, self.dist)
 
     def _initialise(self, model: nn.Module, source: str) -> None:
-        """Fine-tuning: the model's weights from ``source`` (same architecture; the optimizer starts fresh)."""
+        """Fine-tuning: the model's weights from ``source`` (the optimizer starts fresh). Same architecture, or with
+        ``train.init_strict`` false a larger one: the tensors ``source`` lacks keep their initialisation."""
         weights = ckpt.find_weights(source)
         state, _ = ckpt.load_weights(weights, device="cpu")
-        ckpt.load_model_state(model, state, str(weights))
-        self.info(f"initialised the model from {weights}")
+        new = ckpt.load_model_state(model, state, str(weights), allow_missing=not self.cfg.train.init_strict)
+        self.info(f"initialised the model from {weights}" + (f"; {len(new)} tensors it lacks keep their "
+                                                             f"initialisation ({ckpt.module_counts(new)})" if new else ""))
 
     # ---- set-up of the run
     def _setup(self) -> tuple[nn.Module, SeededDataset, SeededDataset | None, _Position]:

@@ -154,6 +154,25 @@ class MambaStreamMixer(nn.Module):
             x = x + blk.drop_path(blk.mlp(blk.norm2(x)))
         return split_stream(x, t, s)
 
+    def zero_residual_(self) -> None:
+        """Zero the last projection of every residual branch: the mixer becomes the identity."""
+        _zero_linears(self.block.op.out_proj, self.reverse.out_proj if self.reverse is not None else None,
+                      self.block.mlp.fc2 if self.block.mlp is not None else None)
+
+
+def _zero_linears(*layers: nn.Linear | None) -> None:
+    with torch.no_grad():
+        for layer in layers:
+            if layer is not None:
+                layer.weight.zero_()
+                if layer.bias is not None:
+                    layer.bias.zero_()
+
+
+def zero_transformer_residual_(layer: nn.TransformerEncoderLayer) -> None:
+    """A pre-norm encoder layer as the identity: its attention and feed-forward branches end in zero projections."""
+    _zero_linears(layer.self_attn.out_proj, layer.linear2)
+
 
 def transformer_layer(d_model: int, heads: int) -> nn.TransformerEncoderLayer:
     """A standard pre-norm Transformer encoder layer (MHA + FFN d->2d->d, ReLU, no dropout), (B, L, C)."""
@@ -198,6 +217,9 @@ class TransformerStreamMixer(nn.Module):
         t, s = streams.shape[1], streams.shape[2]
         return split_stream(self.layer(interleave(streams, points)), t, s)
 
+    def zero_residual_(self) -> None:
+        zero_transformer_residual_(self.layer)
+
 
 class SwinStreamMixer(nn.Module):
     """The ``swin`` layer type: a pre-norm Transformer layer inside each segment [F_I^u, F_P] (window tokens attend
@@ -218,6 +240,9 @@ class SwinStreamMixer(nn.Module):
             mask = F.pad(mask[:, :s, :s], (0, segments.shape[1] - s, 0, segments.shape[1] - s), value=False)
         out = self.layer(segments, src_mask=_heads_mask(mask, b, self.heads))
         return split_stream(out.reshape(b, -1, c), t, s)
+
+    def zero_residual_(self) -> None:
+        zero_transformer_residual_(self.layer)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -416,6 +441,10 @@ class HierarchicalInteraction(nn.Module):
             nn.ModuleList(build_mlayer(cfg, self.level_sizes[k], ic.window_sizes[k], i, k)
                           for i in range(self.num_layers))
             for k in range(self.active_levels))
+        if ic.identity_init:  # Focus is the identity at init anyway (adaLN-Zero)
+            for layer in (m for level in self.levels for m in level):
+                if layer.sweep is not None:
+                    layer.sweep.mixer.zero_residual_()
         self.policy = None
         if pc.enabled:
             from fsi2p.models.policy import DLAS

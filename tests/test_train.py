@@ -594,6 +594,34 @@ def test_weight_average_matches_its_reference_and_swaps_back():
         WeightAverage(model, 1.0)
 
 
+def test_weight_average_copies_the_policys_reward_baseline():
+    """DLAS's reward baseline (and V) are running statistics of training: the average copies them (an average would
+    start from the placeholder 0 and lag the live baseline), while the policy heads' weights are averaged."""
+    from fsi2p.engine.ema import WeightAverage, copied_keys, ema_reference
+    from fsi2p.models.policy import DLAS
+
+    torch.manual_seed(0)
+    policy = DLAS(8, num_levels=2, l_max=3, hidden=4, advantage_norm=True)
+    assert copied_keys(nn.ModuleDict({"policy": policy})) == {"policy.baseline", "policy.advantage_var"}
+    avg = WeightAverage(policy, 0.9)
+    history = [{k: v.clone() for k, v in policy.state_dict().items()}]
+    for step in range(4):
+        decision = policy(torch.randn(2, 32))
+        policy.loss(torch.tensor(1.0 + step), decision.log_prob, decision.entropy)  # moves the baseline and V
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(torch.randn_like(p))
+        avg.update(policy)
+        history.append({k: v.clone() for k, v in policy.state_dict().items()})
+    assert float(policy.baseline) > 0.1
+    torch.testing.assert_close(avg.state["baseline"], policy.baseline, rtol=0, atol=0)
+    torch.testing.assert_close(avg.state["advantage_var"], policy.advantage_var, rtol=0, atol=0)
+    want = ema_reference(history, 0.9, copied_keys(policy))
+    for k, v in want.items():
+        torch.testing.assert_close(avg.state[k], v, rtol=1e-6, atol=1e-6)
+    assert not torch.equal(avg.state["heads.0.1.weight"], policy.heads[0][1].weight)  # weights are averaged
+
+
 def test_validation_of_live_and_average_in_one_pass_equals_two_separate_passes(tmp_path):
     """The trainer loads each validation batch once for both weight sets; with a loss that draws random numbers the
     values still equal a pass of each set alone (own RNG stream per set), so live values do not depend on the EMA."""

@@ -44,6 +44,8 @@ class DLAS(nn.Module):
     ``baseline_count`` (0-dim long, rewards seen).
     """
 
+    ema_copy_buffers = ("baseline", "advantage_var")  # a weight average copies these running reward statistics
+
     def __init__(self, d_model: int, num_levels: int, l_max: int, hidden: int = 128, reward_delta: float = 1e-6,
                  baseline_momentum: float = 0.9, loss_weights: tuple[float, float] = (1.0, 1.0),
                  entropy_weight: float = 0.0, advantage_norm: bool = False):

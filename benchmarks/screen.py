@@ -8,7 +8,8 @@ on the same data, data order (``train.seed``) and step count, two seeds each. Wr
 
 ``train`` trains ``RUNS/VARIANT-sSEED`` for ``--steps`` optimizer steps (``--resume`` where a checkpoint exists, so a
 stopped call continues exactly) and then evaluates it on the validation split with the quick check (poselib, one
-RANSAC seed, 8 px at 640 width). ``report`` reads every finished run under ``--runs`` and, with ``--previous``, keeps the
+RANSAC seed, 8 px at the run's image width: 20 px at 640 for the screen's 256-px images, whatever pixel
+reference the run's config stores, see ``quick_eval_args``). ``report`` reads every finished run under ``--runs`` and, with ``--previous``, keeps the
 rows of an earlier report whose run folders are gone (runs are kept outside the repository; the report is not), so
 the screen can be filled in over several sittings. Judged as the issue asks: training fine recall and coarse loss
 (mean of the logged windows in the last ``--window`` steps), the trainer's validation losses, and the validation
@@ -54,7 +55,8 @@ VARIANTS: dict[str, list[str]] = {
 # A combination is also read against its best single switch, at the same seed (is it ahead of what is adopted?).
 ALSO_AGAINST: dict[str, str] = {"recipe": "rgb"}
 COMMON = ["train.checkpoint_every=250", "train.log_every=20", "train.keep_epoch_checkpoints=false"]
-QUICK_EVAL = ["--pnp", "poselib", "eval.reprojection_error=20"]
+QUICK_PNP = ["--pnp", "poselib"]
+QUICK_PX = 8.0  # the quick check's RANSAC threshold in pixels of the run's own images (256 wide here)
 EVAL_DIR = "eval-val-quick"
 
 
@@ -83,13 +85,25 @@ def last_step(run: Path) -> int:
     return 0 if last is None else int(read_state(last)["progress"].get("step", 0))
 
 
+def quick_eval_args(run: Path) -> list[str]:
+    """The quick check's overrides for ``run``: ``eval.reprojection_error`` is read at the config's pixel reference
+    width and scaled to the image, so the same QUICK_PX at the image needs a value per config (20 at the reference's
+    640 px; 8 for a run that stores ``data.pixel_reference_width=null``, which scales nothing)."""
+    from fsi2p.config import load_config
+    from fsi2p.geometry.camera import pixel_scale
+
+    data = load_config(run / "config.yaml").data
+    scale = pixel_scale(int(data.image_size[1]), data.pixel_reference_width)
+    return [*QUICK_PNP, f"eval.reprojection_error={QUICK_PX / scale:g}"]
+
+
 def train_one(args: argparse.Namespace) -> int:
     run = args.runs / run_name(args.variant, args.seed)
     if last_step(run) < args.steps:
         fsi2p(*train_command(args.variant, args.seed, args.steps, args.data, run))
     if not (run / EVAL_DIR / "metrics.json").is_file():
         fsi2p("eval", "--checkpoint", str(run), "--data", str(args.data), "--split", "val",
-              "--out", str(run / EVAL_DIR), *QUICK_EVAL)
+              "--out", str(run / EVAL_DIR), *quick_eval_args(run))
     return 0
 
 
@@ -189,7 +203,8 @@ def markdown(rows: list[dict[str, Any]], summary: list[dict[str, Any]], command:
     rule = "|---" * (len(COLUMNS) + 3) + "|"
     lines = [f"`{command}`", "", f"Every run: `baseline-cpu-small` from scratch plus the variant's overrides "
              f"(benchmarks/screen.py); training means over the last {window} steps; the trainer's last validation "
-             "(24 pairs); the validation split with the quick check (poselib, 1 RANSAC seed, 8 px at 640).", "",
+             "(24 pairs); the validation split with the quick check (poselib, 1 RANSAC seed, 8 px at the 256-px "
+             "images).", "",
              "Per run:", "", "| run | steps | s/iter |" + head[1:], rule]
     for r in sorted(rows, key=lambda r: (list(VARIANTS).index(r["variant"]), r["seed"])):
         cells = [_fmt((r[k], math.nan), sc, d) for k, _, sc, d in COLUMNS]

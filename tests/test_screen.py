@@ -125,3 +125,15 @@ def test_report_without_runs_fails_in_one_line(tmp_path, capsys):
     assert SC.main(["report", "--runs", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
     assert not (tmp_path / "x.json").exists()
+
+
+def test_quick_check_uses_the_same_pixels_at_the_image_whatever_the_pixel_reference(tmp_path):
+    """eval.reprojection_error is read at the config's pixel reference width: 20 at 640 and 8 without a reference
+    are both 8 px at the 256-px images (a fixed 20 gave the unscaled-radii runs 2.5x the threshold)."""
+    from fsi2p.config import save_config
+
+    cfg = load_config("baseline-cpu-small")
+    for name, extra, want in (("scaled", [], "20"), ("unscaled", ["data.pixel_reference_width=null"], "8")):
+        (tmp_path / name).mkdir()
+        save_config(apply_overrides(cfg, extra), tmp_path / name / "config.yaml")
+        assert SC.quick_eval_args(tmp_path / name) == ["--pnp", "poselib", f"eval.reprojection_error={want}"]

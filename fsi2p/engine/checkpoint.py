@@ -132,10 +132,11 @@ def load_model_state(model: nn.Module, state: dict[str, torch.Tensor], source: s
     (name and shape), so a file of another architecture still fails. Returns the model's keys left as initialised.
     """
     missing, unexpected = _key_diff(model.state_dict().keys(), state.keys())
-    if (missing and not allow_missing) or unexpected:
+    refused = [] if allow_missing else missing
+    if refused or unexpected:
         parts = []
-        if missing and not allow_missing:
-            parts.append(f"missing {len(missing)} (e.g. {', '.join(missing[:3])})")
+        if refused:
+            parts.append(f"missing {len(refused)} (e.g. {', '.join(refused[:3])})")
         if unexpected:
             parts.append(f"unexpected {len(unexpected)} (e.g. {', '.join(unexpected[:3])})")
         raise FsI2PError(f"{source}: weights do not fit this model: {'; '.join(parts)}")

@@ -253,6 +253,7 @@ class TrainConfig:
     max_val_pairs: int | None = None  # validate on the first N pairs only
     checkpoint_every: int | None = None  # optimizer steps between checkpoints/last (epoch ends always save)
     keep_epoch_checkpoints: bool = True  # also keep checkpoints/epoch-N/
+    keep_step_checkpoints: bool = False  # also keep each periodic and the final save as checkpoints/step-N/
     device: str = "auto"  # "auto" = cuda (LOCAL_RANK under torchrun) when available, else cpu
     find_unused_parameters: bool = False  # DDP; needed when some branches get no gradient
     # the model's parameter-free per-batch work (patches, point partition, coarse ground truth) runs in the

@@ -267,6 +267,26 @@ def test_gradient_accumulation_equals_one_step_on_the_mean_gradient(tmp_path):
     assert not torch.allclose(single.head.weight, res.model.head.weight, atol=1e-4)
 
 
+def test_keep_step_checkpoints_keeps_each_periodic_and_the_final_save(tmp_path):
+    """checkpoint_every 3 over 4-pair epochs to 7 steps: step-3, step-4 (an epoch end on no multiple: not kept),
+    step-6, step-7 (the final save); each a hard link of what checkpoints/last held at that step."""
+    cfg = toy_config(**{"train.max_iterations": 7, "train.checkpoint_every": 3, "train.keep_step_checkpoints": True,
+                        "train.keep_epoch_checkpoints": False})
+    train(cfg, tmp_path / "run", data=toy_source(), model_builder=tiny_model)
+    root = tmp_path / "run" / "checkpoints"
+    kept = sorted(p.name for p in root.iterdir() if p.name.startswith("step-"))
+    assert kept == ["step-3", "step-6", "step-7"]
+    for name in kept:
+        assert ckpt.read_state(root / name)["progress"]["step"] == int(name.split("-")[1])
+    last = root / "last" / "model.safetensors"
+    assert (root / "step-7" / "model.safetensors").stat().st_ino == last.stat().st_ino  # linked, not copied
+    short = train(apply_overrides(cfg, ["train.max_iterations=3", "train.keep_step_checkpoints=false"]),
+                  tmp_path / "short", data=toy_source(), model_builder=tiny_model)
+    kept3 = load_file(str(root / "step-3" / "model.safetensors"))
+    assert all(torch.equal(kept3[k], v) for k, v in short.model.state_dict().items())
+    assert not any(p.name.startswith("step-") for p in (tmp_path / "short" / "checkpoints").iterdir())
+
+
 def test_checkpoint_is_safetensors_and_carries_its_config(tmp_path):
     cfg = toy_config(**{"train.max_iterations": 2, "train.checkpoint_every": 1})
     res = train(cfg, tmp_path / "run", data=toy_source(), model_builder=tiny_model)

@@ -124,6 +124,7 @@ train:                      # sec. 6
   max_val_pairs: null
   checkpoint_every: null    # optimizer steps between checkpoints/last; epoch ends always save
   keep_epoch_checkpoints: true
+  keep_step_checkpoints: false  # also keep each checkpoint_every save (and the last one) as checkpoints/step-N
   device: auto
   find_unused_parameters: false
 eval:                       # sec. 5

@@ -490,6 +490,12 @@ class Trainer:
             ckpt.commit_directory(tmp, root / names[0])
         barrier(self.dist)
 
+    def _names(self, pos: _Position, periodic: bool = True) -> list[str]:
+        """Folders a save publishes: ``last``, and ``step-N`` for a periodic or final save with
+        ``train.keep_step_checkpoints`` (hard links to the same files: snapshots for learning curves cost no disk)."""
+        keep = self.cfg.train.keep_step_checkpoints and periodic
+        return ["last"] + ([f"step-{pos.step}"] if keep else [])
+
     def _progress(self, pos: _Position) -> dict[str, Any]:
         return {"step": pos.step, "epoch": pos.epoch, "batch_in_epoch": pos.batch,
                 "world_size": self.dist.world_size, "last_val": self.last_val, "time": time.time()}
@@ -688,7 +694,7 @@ class Trainer:
                 stopped = True
                 break
             if tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0:
-                self._save(["last"], self._progress(pos))
+                self._save(self._names(pos), self._progress(pos))
             self._after_step(pos.step)
         bar.close()
         done = self._finished(pos)
@@ -696,7 +702,7 @@ class Trainer:
             self._log_window(pos.step, pos.epoch)
         if stopped:  # at max_iterations, mid-epoch
             self.last_val = self._validate_and_log(pos.step, pos.epoch)
-            self._save(["last"], self._progress(pos))
+            self._save(self._names(pos), self._progress(pos))
             self.logger.plot()
             self._after_step(pos.step)
             return True
@@ -741,7 +747,8 @@ class Trainer:
         done = self._finished(pos)
         if pos.epoch % tc.val_every == 0 or done:
             self.last_val = self._validate_and_log(pos.step, pos.epoch - 1)
-        names = ["last"] + ([f"epoch-{pos.epoch}"] if tc.keep_epoch_checkpoints else [])
+        periodic = done or (tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0)
+        names = self._names(pos, periodic) + ([f"epoch-{pos.epoch}"] if tc.keep_epoch_checkpoints else [])
         self._save(names, self._progress(pos))
         self.logger.plot()
         self._after_step(pos.step)
@@ -794,7 +801,8 @@ _now = time.monotonic  # the clock of train.max_minutes (tests replace it)
 
 
 RESUME_MAY_CHANGE = ("train.epochs", "train.max_iterations", "train.max_minutes", "train.log_every", "train.val_every",
-                     "train.checkpoint_every", "train.max_val_pairs", "train.keep_epoch_checkpoints", "train.device",
+                     "train.checkpoint_every", "train.max_val_pairs", "train.keep_epoch_checkpoints",
+                     "train.keep_step_checkpoints", "train.device",
                      "data.num_workers", "data.root")
 
 

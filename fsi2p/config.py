@@ -230,6 +230,9 @@ class TrainConfig:
     max_minutes: float | None = None
     lr: float = 1e-4  # per process; DDP averages gradients, the LR is NOT scaled by the world size
     weight_decay: float = 1e-6
+    # ((name prefix, factor), ...): parameters whose name starts with the prefix train at lr x factor (first match
+    # wins), e.g. [[interaction, 10]] for modules added to a trained network; () = one group (the reference)
+    lr_multipliers: tuple[tuple[str, float], ...] = ()
     lr_step: int = 1  # decay step size, in epochs (lr_schedule=epoch) or optimizer steps (lr_schedule=iteration)
     lr_gamma: float = 0.95
     lr_schedule: Literal["epoch", "iteration"] = "epoch"  # epoch = the reference's StepLR; iteration = per step
@@ -745,6 +748,9 @@ def validate_config(cfg: Config) -> None:
     positive("train.checkpoint_every", t.checkpoint_every, allow_none=True)
     if t.weight_decay < 0:
         raise FsI2PError(f"train.weight_decay must be >= 0, got {t.weight_decay}")
+    for prefix, factor in t.lr_multipliers:
+        if not prefix or not factor > 0:
+            raise FsI2PError(f"train.lr_multipliers: each entry is [name prefix, factor > 0], got {[prefix, factor]}")
     fl = m.loss.fine
     positive("model.loss.fine.max_samples", fl.max_samples)
     if not 1 <= fl.cluster_size <= fl.max_samples:

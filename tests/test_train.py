@@ -215,6 +215,37 @@ def test_resume_with_accumulation_in_process(tmp_path):
     assert [(r["loss"], r["lr"]) for r in a] == [(r["loss"], r["lr"]) for r in b]
 
 
+def test_lr_multipliers_scale_their_parameters_steps_and_resume_exactly(tmp_path):
+    """train.lr_multipliers=[[head, 10]]: Adam's first step moves every parameter by about lr (g / |g|), the head's
+    by 10 lr; metrics.csv logs the base lr; a run stopped at 2 and resumed to 4 equals a straight run; a prefix
+    that names no parameter is a one-line error."""
+    extra = {"train.lr_multipliers": "[[head,10]]", "train.lr": 1e-3}
+    cfg = toy_config(**extra, **{"train.max_iterations": 1})
+    seed_everything(cfg.train.seed)
+    start = tiny_model_deterministic(cfg.model).state_dict()
+    res = train(cfg, tmp_path / "one", data=toy_source(), model_builder=tiny_model_deterministic)
+    moved = {k: (v - start[k]).abs().max().item() for k, v in res.model.state_dict().items()}
+    assert moved["head.weight"] == pytest.approx(1e-2, rel=1e-3) and moved["head.bias"] == pytest.approx(1e-2, rel=1e-3)
+    assert moved["conv.weight"] == pytest.approx(1e-3, rel=1e-3) and moved["point.weight"] == pytest.approx(1e-3, rel=1e-3)
+    assert [r["lr"] for r in train_rows(tmp_path / "one")] == [1e-3]
+
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    train(toy_config(**extra, **{"train.max_iterations": 4}), ref, data=toy_source(), model_builder=tiny_model)
+    train(toy_config(**extra, **{"train.max_iterations": 2}), run, data=toy_source(), model_builder=tiny_model)
+    train(toy_config(**extra, **{"train.max_iterations": 4}), run, resume=True, data=toy_source(),
+          model_builder=tiny_model)
+    assert [(r["loss"], r["lr"]) for r in train_rows(ref)] == [(r["loss"], r["lr"]) for r in train_rows(run)]
+    wa = load_file(str(ref / "checkpoints" / "last" / "model.safetensors"))
+    wb = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    with pytest.raises(FsI2PError, match="no parameter name starts with 'haed'"):
+        train(toy_config(**{"train.lr_multipliers": "[[haed,10]]", "train.max_iterations": 1}), tmp_path / "typo",
+              data=toy_source(), model_builder=tiny_model)
+    assert not (tmp_path / "typo").exists()  # nothing written
+    with pytest.raises(FsI2PError, match="factor > 0"):
+        toy_config(**{"train.lr_multipliers": "[[head,0]]"})
+
+
 def test_max_minutes_stops_on_the_clock_and_resume_continues_exactly(tmp_path, monkeypatch):
     """train.max_minutes: with a clock that advances one minute per reading, a 2.5-minute budget stops after step
     3 (mid-epoch), saves last with its data position, and --resume without a budget ends where a straight run does."""

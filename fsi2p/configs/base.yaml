@@ -109,6 +109,7 @@ train:                      # sec. 6
   max_iterations: null      # optimizer steps; replaces epochs as the stopping rule when set
   lr: 1.0e-4                # per process; not scaled with the DDP world size
   weight_decay: 1.0e-6
+  lr_multipliers: []        # [[name prefix, factor], ...]: those parameters train at lr x factor (first match wins)
   lr_step: 1                # StepLR, epochs
   lr_gamma: 0.95
   lr_schedule: epoch        # epoch = StepLR per epoch (reference) | iteration = lr_step counts optimizer steps

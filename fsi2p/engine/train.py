@@ -569,7 +569,8 @@ class Trainer:
         self.core = model
         if last is None and tc.init_checkpoint:
             self._initialise(model, tc.init_checkpoint)
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        self.optimizer = torch.optim.Adam(parameter_groups(model, tc.lr_multipliers), lr=tc.lr,
+                                          weight_decay=tc.weight_decay)
         self.last_val: dict[str, float] = {}
         self.resumed = last is not None  # the lr needs no scheduler state: it is learning_rate(step, epoch)
         self.ema: WeightAverage | None = None
@@ -731,8 +732,9 @@ class Trainer:
         tc = self.cfg.train
         if tc.grad_clip_norm is not None:
             torch.nn.utils.clip_grad_norm_(self.core.parameters(), tc.grad_clip_norm)
+        lr = learning_rate(tc, pos.step, pos.epoch)
         for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(tc, pos.step, pos.epoch)
+            group["lr"] = lr * group.get("lr_scale", 1.0)
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         if self.ema is not None:
@@ -763,20 +765,40 @@ class Trainer:
         sums = {k: float(sum(v)) for k, v in w.values.items()}
         counts = {k: len(v) for k, v in w.values.items()}
         means = reduce_sums(sums, counts, self.dist)
-        lr = float(self.optimizer.param_groups[0]["lr"])
-        self.logger.log("train", step, epoch + 1, means, lr=lr,
+        self.logger.log("train", step, epoch + 1, means, lr=self._base_lr(),
                         sec_per_iter=(time.perf_counter() - w.start) / max(w.steps, 1))
         self.window = _Window()
+
+    def _base_lr(self) -> float:
+        """The lr of the last step before ``train.lr_multipliers`` (what metrics.csv logs)."""
+        group = self.optimizer.param_groups[0]
+        return float(group["lr"]) / group.get("lr_scale", 1.0)
 
     def _validate_and_log(self, step: int, epoch: int) -> dict[str, float]:
         if self.val_loader is None:
             return {}
         t0 = time.perf_counter()
         values = self.validate(self.val_loader, self.ema)  # the average on the same pairs as ema_*
-        self.logger.log("val", step, epoch + 1, values, lr=float(self.optimizer.param_groups[0]["lr"]))
+        self.logger.log("val", step, epoch + 1, values, lr=self._base_lr())
         shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
         self.info(f"validation after epoch {epoch + 1} / step {step}: {shown} ({time.perf_counter() - t0:.1f} s)")
         return values
+
+
+def parameter_groups(model: nn.Module, multipliers: tuple[tuple[str, float], ...]) -> list[dict[str, Any]]:
+    """Adam parameter groups: one per ``(name prefix, factor)`` of ``train.lr_multipliers`` (first match wins;
+    ``lr_scale`` = factor), then the rest at factor 1; without multipliers one group of every parameter, in
+    ``model.parameters()`` order (the reference). A prefix that names no parameter is an error (a typo would
+    otherwise train everything at one lr silently)."""
+    groups: list[list[nn.Parameter]] = [[] for _ in range(len(multipliers) + 1)]
+    for name, param in model.named_parameters():
+        hit = next((i for i, (prefix, _) in enumerate(multipliers) if name.startswith(prefix)), len(multipliers))
+        groups[hit].append(param)
+    for (prefix, _), params in zip(multipliers, groups):
+        if not params:
+            raise FsI2PError(f"train.lr_multipliers: no parameter name starts with {prefix!r}")
+    scales = [float(f) for _, f in multipliers] + [1.0]
+    return [{"params": p, "lr_scale": f} for p, f in zip(groups, scales) if p]
 
 
 def learning_rate(tc: Any, step: int, epoch: int) -> float:

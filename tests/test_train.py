@@ -227,7 +227,7 @@ def test_lr_multipliers_scale_their_parameters_steps_and_resume_exactly(tmp_path
     moved = {k: (v - start[k]).abs().max().item() for k, v in res.model.state_dict().items()}
     assert moved["head.weight"] == pytest.approx(1e-2, rel=1e-3) and moved["head.bias"] == pytest.approx(1e-2, rel=1e-3)
     assert moved["conv.weight"] == pytest.approx(1e-3, rel=1e-3) and moved["point.weight"] == pytest.approx(1e-3, rel=1e-3)
-    assert [r["lr"] for r in train_rows(tmp_path / "one")] == [1e-3]
+    assert [r["lr"] for r in train_rows(tmp_path / "one")] == [1e-3]  # exactly: group 0 is the unscaled one
 
     ref, run = tmp_path / "ref", tmp_path / "run"
     train(toy_config(**extra, **{"train.max_iterations": 4}), ref, data=toy_source(), model_builder=tiny_model)

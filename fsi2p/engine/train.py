@@ -786,18 +786,18 @@ class Trainer:
 
 
 def parameter_groups(model: nn.Module, multipliers: tuple[tuple[str, float], ...]) -> list[dict[str, Any]]:
-    """Adam parameter groups: one per ``(name prefix, factor)`` of ``train.lr_multipliers`` (first match wins;
-    ``lr_scale`` = factor), then the rest at factor 1; without multipliers one group of every parameter, in
-    ``model.parameters()`` order (the reference). A prefix that names no parameter is an error (a typo would
-    otherwise train everything at one lr silently)."""
+    """Adam parameter groups: the parameters no prefix of ``train.lr_multipliers`` names (factor 1, first, so
+    that group 0 carries the base lr), then one group per ``(name prefix, factor)`` (first match wins;
+    ``lr_scale`` = factor); without multipliers one group of every parameter in ``model.parameters()`` order (the
+    reference). A prefix that names no parameter is an error (a typo would otherwise go unnoticed)."""
     groups: list[list[nn.Parameter]] = [[] for _ in range(len(multipliers) + 1)]
     for name, param in model.named_parameters():
-        hit = next((i for i, (prefix, _) in enumerate(multipliers) if name.startswith(prefix)), len(multipliers))
+        hit = next((i + 1 for i, (prefix, _) in enumerate(multipliers) if name.startswith(prefix)), 0)
         groups[hit].append(param)
-    for (prefix, _), params in zip(multipliers, groups):
+    for (prefix, _), params in zip(multipliers, groups[1:]):
         if not params:
             raise FsI2PError(f"train.lr_multipliers: no parameter name starts with {prefix!r}")
-    scales = [float(f) for _, f in multipliers] + [1.0]
+    scales = [1.0] + [float(f) for _, f in multipliers]
     return [{"params": p, "lr_scale": f} for p, f in zip(groups, scales) if p]
 
 

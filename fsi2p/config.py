@@ -244,6 +244,9 @@ class TrainConfig:
     # false: the model may have tensors init_checkpoint lacks (they keep their initialisation), e.g. FS-I2P started
     # from a trained baseline; every tensor of the file must still fit the model
     init_strict: bool = True
+    # with init_checkpoint and data.neighbor_limits unset: take the file's neighbour limits (the KPConv
+    # neighbourhoods its weights were trained with) instead of calibrating on this data; false: calibrate
+    init_neighbor_limits: bool = True
     grad_accumulation: int = 1  # micro-batches per optimizer step (per process)
     grad_clip_norm: float | None = None
     # exponential moving average of the weights (decay per optimizer step, e.g. 0.998 ~ the last 500 steps),

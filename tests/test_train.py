@@ -514,6 +514,20 @@ def test_init_checkpoint_starts_a_fresh_run_from_given_weights(tmp_path):
               data=toy_source(), model_builder=tiny_model)
 
 
+def test_a_fine_tune_keeps_the_neighbour_limits_its_weights_were_trained_with(tmp_path):
+    """init_checkpoint trained with limits [5, 6, 7, 8]: a fine-tune without data.neighbor_limits takes them (the
+    toy data would calibrate [11, 12, 13, 14]); train.init_neighbor_limits=false calibrates; explicit limits win."""
+    train(toy_config(**{"train.max_iterations": 1, "data.neighbor_limits": "[5,6,7,8]"}), tmp_path / "src",
+          data=toy_source(), model_builder=tiny_model)
+    cfg = toy_config(**{"train.max_iterations": 1, "train.init_checkpoint": str(tmp_path / "src")})
+    cases = {"kept": [], "calibrated": ["train.init_neighbor_limits=false"], "explicit": ["data.neighbor_limits=[9,9,9,9]"]}
+    for name, extra in cases.items():
+        train(apply_overrides(cfg, extra), tmp_path / name, data=toy_source(), model_builder=tiny_model)
+    limits = {name: list(ckpt.read_config(tmp_path / name / "checkpoints" / "last").data.neighbor_limits)
+              for name in cases}
+    assert limits == {"kept": [5, 6, 7, 8], "calibrated": [11, 12, 13, 14], "explicit": [9, 9, 9, 9]}
+
+
 class GrownModel(TinyModel):
     """TinyModel plus a module the tiny model's checkpoints lack (as FS-I2P's interaction on a baseline)."""
 

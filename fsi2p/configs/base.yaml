@@ -115,6 +115,7 @@ train:                      # sec. 6
   lr_schedule: epoch        # epoch = StepLR per epoch (reference) | iteration = lr_step counts optimizer steps
   warmup_iterations: 0
   init_checkpoint: null     # fine-tuning: start a fresh run from these weights (a run, checkpoint or .safetensors)
+  init_neighbor_limits: true  # ... and its neighbour limits, when data.neighbor_limits is unset (false: calibrate)
   grad_accumulation: 1
   grad_clip_norm: null
   ema_decay: null           # weight EMA per optimizer step (e.g. 0.998); checkpoints get ema.safetensors

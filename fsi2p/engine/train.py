@@ -438,6 +438,12 @@ class Trainer:
         d = self.cfg.data
         if d.neighbor_limits is not None:
             return
+        inherited = self._init_neighbor_limits()
+        if inherited is not None:  # the weights keep the neighbourhood sizes they were trained with
+            d.neighbor_limits = inherited
+            self.info(f"neighbour limits {inherited} from {self.cfg.train.init_checkpoint} (the weights were "
+                      f"trained with them; train.init_neighbor_limits=false calibrates on this data instead)")
+            return
         if self.data.calibrate is None:
             raise FsI2PError("data.neighbor_limits is not set and this data source cannot calibrate them")
         limits = None
@@ -450,6 +456,16 @@ class Trainer:
             self.info(f"calibrated neighbour limits {limits} in {time.perf_counter() - t0:.1f} s "
                       f"(stored in the config)")
         d.neighbor_limits = broadcast_ints(limits, d.num_stages, self.dist)
+
+    def _init_neighbor_limits(self) -> list[int] | None:
+        """``train.init_checkpoint``'s stored neighbour limits, when the run should take them (else None)."""
+        tc = self.cfg.train
+        if not (tc.init_checkpoint and tc.init_neighbor_limits):
+            return None
+        limits = ckpt.read_config(ckpt.find_weights(tc.init_checkpoint)).data.neighbor_limits
+        if limits is None or len(limits) != self.cfg.data.num_stages:
+            return None
+        return [int(k) for k in limits]
 
     def _loader(self, dataset: SeededDataset, sampler: torch.utils.data.Sampler, collate: Callable,
                 seed: int) -> DataLoader:

@@ -506,10 +506,12 @@ class Trainer:
             ckpt.commit_directory(tmp, root / names[0])
         barrier(self.dist)
 
-    def _names(self, pos: _Position, periodic: bool = True) -> list[str]:
-        """Folders a save publishes: ``last``, and ``step-N`` for a periodic or final save with
-        ``train.keep_step_checkpoints`` (hard links to the same files: snapshots for learning curves cost no disk)."""
-        keep = self.cfg.train.keep_step_checkpoints and periodic
+    def _names(self, pos: _Position, final: bool = False) -> list[str]:
+        """Folders a save publishes: ``last``, and ``step-N`` for a periodic (``train.checkpoint_every``) or the
+        final save with ``train.keep_step_checkpoints`` (hard links to the same files: snapshots cost no disk)."""
+        tc = self.cfg.train
+        periodic = tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0
+        keep = tc.keep_step_checkpoints and (final or periodic)
         return ["last"] + ([f"step-{pos.step}"] if keep else [])
 
     def _progress(self, pos: _Position) -> dict[str, Any]:
@@ -719,7 +721,7 @@ class Trainer:
             self._log_window(pos.step, pos.epoch)
         if stopped:  # at max_iterations, mid-epoch
             self.last_val = self._validate_and_log(pos.step, pos.epoch)
-            self._save(self._names(pos), self._progress(pos))
+            self._save(self._names(pos, final=True), self._progress(pos))
             self.logger.plot()
             self._after_step(pos.step)
             return True
@@ -765,8 +767,7 @@ class Trainer:
         done = self._finished(pos)
         if pos.epoch % tc.val_every == 0 or done:
             self.last_val = self._validate_and_log(pos.step, pos.epoch - 1)
-        periodic = done or (tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0)
-        names = self._names(pos, periodic) + ([f"epoch-{pos.epoch}"] if tc.keep_epoch_checkpoints else [])
+        names = self._names(pos, final=done) + ([f"epoch-{pos.epoch}"] if tc.keep_epoch_checkpoints else [])
         self._save(names, self._progress(pos))
         self.logger.plot()
         self._after_step(pos.step)

@@ -13,7 +13,6 @@ every run has logged all of it (a run that stopped earlier ends the table).
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import statistics
 import sys
@@ -21,7 +20,9 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from runs_table import _float, script_command, write_table  # noqa: E402
+from runs_table import script_command, write_table  # noqa: E402
+
+from fsi2p.engine.logging import read_metrics  # noqa: E402
 
 
 def parse_run(spec: str) -> tuple[str, Path]:
@@ -32,16 +33,17 @@ def parse_run(spec: str) -> tuple[str, Path]:
     return (label or (p.parent.name if p.suffix == ".csv" else p.name)), csv_path
 
 
-def train_rows(metrics_csv: Path) -> dict[int, dict[str, float]]:
-    """step -> the logged training window ending there (a resumed run's repeated steps: the last row wins)."""
-    out: dict[int, dict[str, float]] = {}
-    for r in csv.DictReader(metrics_csv.open()):
-        if r["split"] == "train":
-            out[int(r["step"])] = {k: _float(v) for k, v in r.items() if k not in ("split", "step")}
-    return out
+def train_rows(metrics_csv: Path) -> dict[int, dict[str, Any]]:
+    """step -> the logged training window ending there (``read_metrics``'s row; a step logged twice: the last row)."""
+    return {r["step"]: r for r in read_metrics(metrics_csv) if r["split"] == "train"}
 
 
-def window_means(rows: dict[int, dict[str, float]], window: int, metrics: list[str]) -> dict[int, dict[str, float]]:
+def _num(x: Any) -> float:
+    """A logged value as a float: an empty cell (None) or a missing column is nan."""
+    return float(x) if isinstance(x, (int, float)) else math.nan
+
+
+def window_means(rows: dict[int, dict[str, Any]], window: int, metrics: list[str]) -> dict[int, dict[str, float]]:
     """Window end step -> the mean of each metric over the logged rows in (end - window, end].
 
     Only windows the run has logged to the end (its last row reaches ``end``); metrics it lacks are nan."""
@@ -52,7 +54,7 @@ def window_means(rows: dict[int, dict[str, float]], window: int, metrics: list[s
     for end in range(window, last + 1, window):
         inside = [rows[s] for s in rows if end - window < s <= end]
         if inside:
-            out[end] = {m: statistics.fmean(r.get(m, math.nan) for r in inside) for m in metrics}
+            out[end] = {m: statistics.fmean(_num(r.get(m)) for r in inside) for m in metrics}
     return out
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from fsi2p.data.collate import CollateConfig, collate
 from fsi2p.data.correspondences import gt_correspondences, gt_correspondences_ref
-from fsi2p.data.dataset import PairDataset, augment_pair, parse_frame_id, random_zoom_crop
+from fsi2p.data.dataset import PairDataset, augment_pair, color_jitter, parse_frame_id, random_zoom_crop
 from fsi2p.data.io import save_npy, save_pickle, write_depth, write_image
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import back_project, project, scale_intrinsics
@@ -204,6 +204,37 @@ def test_zoom_crop_keeps_projection_and_enlarges_surfaces(tmp_path: Path) -> Non
     np.testing.assert_array_equal(off.K, PairDataset(tmp_path, "train", seed=3, image_size=(H, W))[0].K)
     with pytest.raises(FsI2PError, match="zoom"):
         PairDataset(tmp_path, "train", zoom=1.0)
+
+
+def test_color_jitter_changes_colour_not_geometry(tmp_path: Path) -> None:
+    import cv2
+    red = np.zeros((H, W, 3), dtype=np.uint8)
+    red[..., 0] = 200
+    # strength 0 is the identity (up to the HSV round trip's rounding)
+    assert np.abs(color_jitter(red, 0.0, np.random.default_rng(0)).astype(int) - red).max() <= 1
+    hues = []
+    for seed in range(20):
+        out = color_jitter(red, 1.0, np.random.default_rng(seed))
+        assert out.shape == red.shape and out.dtype == np.uint8
+        hues.append(float(cv2.cvtColor(out[:1, :1], cv2.COLOR_RGB2HSV_FULL)[0, 0, 0]) * 360.0 / 256.0)
+    assert np.ptp(hues) > 180.0  # strength 1: hues spread over the circle
+    assert max(min(h, 360.0 - h) for h in hues) > 90.0
+    # a grey image stays grey (saturation is scaled, not added)
+    grey = np.random.default_rng(1).integers(0, 255, (H, W, 1), dtype=np.uint8).repeat(3, axis=2)
+    g = color_jitter(grey, 1.0, np.random.default_rng(2)).astype(int)
+    assert np.abs(g[..., 0] - g[..., 1]).max() <= 1 and np.abs(g[..., 0] - g[..., 2]).max() <= 1
+    # through the dataset: only the image changes; the cloud, pose and GT are the run's without it
+    build_layout(tmp_path)
+    plain = PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W))[0]
+    jit = PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W), color=0.5)[0]
+    np.testing.assert_array_equal(jit.cloud, plain.cloud)
+    np.testing.assert_array_equal(jit.transform, plain.transform)
+    np.testing.assert_array_equal(jit.corr_indices, plain.corr_indices)
+    assert jit.image.shape == plain.image.shape and np.abs(jit.image.astype(int) - plain.image).mean() > 1.0
+    off = PairDataset(tmp_path, "train", augment=False, seed=3, image_size=(H, W), color=0.5)[0]
+    np.testing.assert_array_equal(off.image, PairDataset(tmp_path, "train", seed=3, image_size=(H, W))[0].image)
+    with pytest.raises(FsI2PError, match="color"):
+        PairDataset(tmp_path, "train", color=1.5)
 
 
 def test_augment_pair_formula() -> None:

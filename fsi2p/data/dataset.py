@@ -85,13 +85,15 @@ class PairDataset:
     zoom: with ``augment``, a random zoom-in before the resize (0 = off): a window whose sides are a fraction
     u ~ U[1 - zoom, 1] of the view's (aspect kept), at a uniform position, is cropped (K shifted) and resized like the
     whole view, so surfaces appear up to 1 / (1 - zoom) times larger; the GT correspondences follow the crop.
+    color: with ``augment``, the strength in [0, 1] of a random photometric change of the image (0 = off; see
+    :func:`color_jitter`); the geometry and every other draw are those of a run without it.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, image_size: tuple[int, int] | None = None,
                  max_points: int | None = None, augment: bool = False, overlap_threshold: float | None = None,
                  depth_scale: float = 1000.0, seed: int = DEFAULT_SEED, r2d: float = 8.0, r3d: float = 0.0375,
                  depth_limit: float = 6.0, pixel_reference_width: float | None = REFERENCE_WIDTH,
-                 zoom: float = 0.0) -> None:
+                 zoom: float = 0.0, color: float = 0.0) -> None:
         self.root = Path(root)
         self.data_dir = self.root / "data"
         self.split = split
@@ -107,6 +109,9 @@ class PairDataset:
         if not 0.0 <= zoom < 1.0:
             raise FsI2PError(f"zoom must be in [0, 1), got {zoom}")
         self.zoom = float(zoom)
+        if not 0.0 <= color <= 1.0:
+            raise FsI2PError(f"color must be in [0, 1], got {color}")
+        self.color = float(color)
         self.overlap_threshold = overlap_threshold
         self.depth_scale = float(depth_scale)
         self.seed = int(seed)
@@ -171,6 +176,8 @@ class PairDataset:
             if self.zoom > 0:  # drawn last: the draws above are those of a run without zoom
                 image, depth, K = random_zoom_crop(image, depth, K, self.zoom, rng)
         image, depth, K = self._resize(image, depth, K)
+        if self.augment and self.color > 0:  # drawn after every other draw, on the resized (smaller) image
+            image = color_jitter(image, self.color, rng)
 
         r2d = scaled_radius(self.r2d, pixel_scale(image.shape[1], self.pixel_reference_width))
         pixels, indices = gt_correspondences(depth, cloud, K, T, r2d=r2d, r3d=self.r3d,
@@ -224,6 +231,24 @@ def random_zoom_crop(image: np.ndarray, depth: np.ndarray, K: np.ndarray, zoom: 
     K[0, 2] -= x0
     K[1, 2] -= y0
     return image[y0:y0 + ch, x0:x0 + cw], depth[y0:y0 + ch, x0:x0 + cw], K
+
+
+def color_jitter(image: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
+    """A random photometric change of an (H, W, 3) uint8 RGB image; the geometry is untouched.
+
+    With s = ``strength`` in [0, 1]: hue rotated by U[-180 s, 180 s] degrees (s = 1: any hue), saturation scaled by
+    U[1 - s/2, 1 + s/2], then brightness and contrast (about the mean) each scaled by U[1 - 0.4 s, 1 + 0.4 s].
+    Why: the synthetic rooms draw a hue per surface, so an RGB model can key on hues that a new room does not share;
+    this makes hue and exposure useless as cues and leaves shape, shading and pattern.
+    """
+    hue = 180.0 * strength * float(rng.uniform(-1.0, 1.0))
+    sat, bright, contrast = (float(rng.uniform(1.0 - a * strength, 1.0 + a * strength)) for a in (0.5, 0.4, 0.4))
+    hsv = cv2.cvtColor(image.astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)  # H in [0, 360), S and V in [0, 1]
+    hsv[..., 0] = (hsv[..., 0] + hue) % 360.0
+    hsv[..., 1] = np.clip(hsv[..., 1] * sat, 0.0, 1.0)
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * bright
+    rgb = (rgb - rgb.mean()) * contrast + rgb.mean()
+    return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def augment_pair(cloud: np.ndarray, T: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

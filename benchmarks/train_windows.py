@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from runs_table import script_command, write_table  # noqa: E402
+from runs_table import _float, script_command, write_table  # noqa: E402
 
 from fsi2p.engine.logging import read_metrics  # noqa: E402
 
@@ -38,11 +38,6 @@ def train_rows(metrics_csv: Path) -> dict[int, dict[str, Any]]:
     return {r["step"]: r for r in read_metrics(metrics_csv) if r["split"] == "train"}
 
 
-def _num(x: Any) -> float:
-    """A logged value as a float: an empty cell (None) or a missing column is nan."""
-    return float(x) if isinstance(x, (int, float)) else math.nan
-
-
 def window_means(rows: dict[int, dict[str, Any]], window: int, metrics: list[str]) -> dict[int, dict[str, float]]:
     """Window end step -> the mean of each metric over the logged rows in (end - window, end].
 
@@ -54,7 +49,8 @@ def window_means(rows: dict[int, dict[str, Any]], window: int, metrics: list[str
     for end in range(window, last + 1, window):
         inside = [rows[s] for s in rows if end - window < s <= end]
         if inside:
-            out[end] = {m: statistics.fmean(_num(r.get(m)) for r in inside) for m in metrics}
+            # an empty cell (None) or a missing column is nan
+            out[end] = {m: statistics.fmean(_float(r.get(m)) for r in inside) for m in metrics}
     return out
 
 

@@ -247,7 +247,8 @@ def color_jitter(image: np.ndarray, strength: float, rng: np.random.Generator) -
     hsv[..., 0] = (hsv[..., 0] + hue) % 360.0
     hsv[..., 1] = np.clip(hsv[..., 1] * sat, 0.0, 1.0)
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * bright
-    rgb = (rgb - rgb.mean()) * contrast + rgb.mean()
+    mean = rgb.mean()
+    rgb = (rgb - mean) * contrast + mean
     return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 

@@ -65,8 +65,12 @@ def pair_row(path: Path, px: float) -> dict[str, Any]:
 
 
 def residuals(d: Any) -> np.ndarray:
-    """(M, 2) matched pixel minus the GT projection of the matched point, in pixels."""
-    return d["corr_pixels"] - project(se3.apply(d["T_gt"], d["corr_points"]), d["K"])
+    """(M, 2) matched pixel minus the GT projection of the matched point, in pixels; NaN where the GT pose puts the
+    point behind the camera (no projection: such a match is wrong, and its clamped projection would swamp a mean)."""
+    cam = se3.apply(d["T_gt"], d["corr_points"])
+    r = d["corr_pixels"] - project(cam, d["K"])
+    r[cam[:, 2] <= 1e-9] = np.nan
+    return r
 
 
 def protocol_inliers(d: Any) -> np.ndarray:
@@ -88,10 +92,13 @@ def residual_summary(files: list[Path]) -> dict[str, Any]:
     if not res:
         return {"matches": 0}
     r = np.concatenate(res)
-    n = np.linalg.norm(r, axis=1)
-    return {"matches": int(len(r)), "median_px": float(np.median(n)),
+    behind = np.isnan(r[:, 0])
+    n = np.where(behind, np.inf, np.linalg.norm(np.nan_to_num(r), axis=1))  # behind the camera: never "under px"
+    front = r[~behind] if (~behind).any() else np.full((1, 2), np.nan)
+    return {"matches": int(len(r)), "behind_camera": int(behind.sum()), "median_px": float(np.median(n)),
             "share_under_px": {f"{t:g}": float((n < t).mean()) for t in RESIDUAL_PX},
-            "mean_offset_uv": [float(x) for x in r.mean(0)], "median_offset_uv": [float(x) for x in np.median(r, 0)],
+            "mean_offset_uv": [float(x) for x in front.mean(0)],
+            "median_offset_uv": [float(x) for x in np.median(front, 0)],
             "ir_of_top_by_score": {f"{k:g}": float(np.mean(v)) for k, v in top.items()}}
 
 
@@ -237,17 +244,18 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
                      f"({s['registered_among_many_right']}) | {s['inliers_right_fraction_among_many_right']:.2f} | "
                      f"{s['failed_many_right_estimate_explains_more']} | {s['max_right']} |")
     lines += ["", "Reprojection residuals of all matches (matched pixel minus the GT projection of the matched point) "
-              "and the 5-cm inlier ratio of the best-scored matches:", "",
-              "| eval | matches | median px | " + " | ".join(f"< {t:g} px" for t in RESIDUAL_PX)
+              "and the 5-cm inlier ratio of the best-scored matches; a match the GT pose puts behind the camera counts "
+              "as over every radius and is left out of the offsets:", "",
+              "| eval | matches | behind camera | median px | " + " | ".join(f"< {t:g} px" for t in RESIDUAL_PX)
               + " | mean offset (u, v) px | median offset (u, v) px | "
               + " | ".join(f"IR top {f:.0%}" for f in TOP_FRACTIONS) + " | IR all |",
-              "|---" * (6 + len(RESIDUAL_PX) + len(TOP_FRACTIONS)) + "|"]
+              "|---" * (7 + len(RESIDUAL_PX) + len(TOP_FRACTIONS)) + "|"]
     for r in results:
         q = r["residuals"]
         if not q["matches"]:
             continue
         offsets = "({:+.2f}, {:+.2f}) | ({:+.2f}, {:+.2f})".format(*q["mean_offset_uv"], *q["median_offset_uv"])
-        lines.append(f"| {r['eval']} | {q['matches']} | {q['median_px']:.2f} | "
+        lines.append(f"| {r['eval']} | {q['matches']} | {q['behind_camera']} | {q['median_px']:.2f} | "
                      + " | ".join(f"{q['share_under_px'][f'{t:g}']:.3f}" for t in RESIDUAL_PX) + f" | {offsets} | "
                      + " | ".join(f"{q['ir_of_top_by_score'][f'{f:g}']:.3f}" for f in (*TOP_FRACTIONS, 1.0)) + " |")
     orc = [r for r in results if "oracle" in r]

@@ -95,6 +95,23 @@ def test_residuals_offsets_and_score_ranking(tmp_path):
     assert q["ir_of_top_by_score"]["0.5"] == 0.0 and q["ir_of_top_by_score"]["1"] == 0.5
 
 
+def test_a_match_behind_the_camera_is_wrong_and_leaves_the_offsets_alone(tmp_path):
+    """A matched point the GT pose puts behind the camera has no projection: it counts as over every radius and
+    stays out of the mean offset (its clamped projection, ~1e8 px away, used to swamp it)."""
+    mq = load_benchmark("match_quality")
+    ev = tmp_path / "eval"
+    path = ev / "pairs" / "s1" / "a.npz"
+    _write_pair(path, [1.0, 2.0, 6.0, 10.0], [True] * 4, False)
+    d = dict(np.load(path))
+    d["corr_points"][3] = [0.3, 0.1, -2.1]  # z = -2.0 in the camera
+    np.savez(path, **d)
+    q = mq.analyse(ev, px=8.0, min_right=1)["residuals"]
+    assert q["matches"] == 4 and q["behind_camera"] == 1
+    assert q["share_under_px"] == {"3": 0.5, "5": 0.5, "8": 0.75}
+    assert np.allclose(q["mean_offset_uv"], [3.0, 0.0], atol=1e-6)  # mean of 1, 2, 6 px
+    assert np.isfinite(q["median_px"]) and abs(q["median_px"] - 4.0) < 1e-6  # 1, 2, 6, inf
+
+
 def test_reference_frames_re_render_the_prepared_images(tmp_path):
     """The noise-free re-render of a pair's image frame has the prepared depth (so families come from that view)."""
     import cv2

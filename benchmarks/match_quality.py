@@ -44,10 +44,15 @@ RESIDUAL_PX = (3.0, 5.0, 8.0)
 TOP_FRACTIONS = (0.1, 0.25, 0.5)
 
 
+def in_front(cam: np.ndarray) -> np.ndarray:
+    """(M, 3) camera-frame points -> (M,) bool: the point has a projection (``project`` clamps the others' depth)."""
+    return cam[:, 2] > 1e-9
+
+
 def roughly_right(points: np.ndarray, pixels: np.ndarray, T_gt: np.ndarray, K: np.ndarray, px: float) -> np.ndarray:
     """points (M, 3) cloud frame, pixels (M, 2) (u, v) -> (M,) bool: the GT projection of the point is within px."""
     cam = se3.apply(T_gt, points)
-    return (cam[:, 2] > 1e-9) & (np.linalg.norm(project(cam, K) - pixels, axis=1) < px)
+    return in_front(cam) & (np.linalg.norm(project(cam, K) - pixels, axis=1) < px)
 
 
 def pair_row(path: Path, px: float) -> dict[str, Any]:
@@ -69,7 +74,7 @@ def residuals(d: Any) -> np.ndarray:
     point behind the camera (no projection: such a match is wrong, and its clamped projection would swamp a mean)."""
     cam = se3.apply(d["T_gt"], d["corr_points"])
     r = d["corr_pixels"] - project(cam, d["K"])
-    r[cam[:, 2] <= 1e-9] = np.nan
+    r[~in_front(cam)] = np.nan
     return r
 
 
@@ -93,7 +98,7 @@ def residual_summary(files: list[Path]) -> dict[str, Any]:
         return {"matches": 0}
     r = np.concatenate(res)
     behind = np.isnan(r[:, 0])
-    n = np.where(behind, np.inf, np.linalg.norm(np.nan_to_num(r), axis=1))  # behind the camera: never "under px"
+    n = np.where(behind, np.inf, np.linalg.norm(r, axis=1))  # behind the camera: never "under px"
     front = r[~behind] if (~behind).any() else np.full((1, 2), np.nan)
     return {"matches": int(len(r)), "behind_camera": int(behind.sum()), "median_px": float(np.median(n)),
             "share_under_px": {f"{t:g}": float((n < t).mean()) for t in RESIDUAL_PX},

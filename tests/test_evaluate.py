@@ -336,7 +336,7 @@ def test_eval_is_deterministic_and_replaces_old_results(toy, tmp_path) -> None:
 
 MESSAGES = {"missing_checkpoint": "checkpoint not found", "corrupt": "not a safetensors file",
             "unknown_split": "no tset.pkl", "unknown_pnp": "--pnp 'magsac'", "missing_data": "dataset folder not found",
-            "model_override": "only eval.* and data.*", "frozen_override": "fixed by the checkpoint",
+            "model_override": "only eval.*, data.* and model.matching.*", "frozen_override": "fixed by the checkpoint",
             "no_limits": "no data.neighbor_limits", "bad_repeats": "--repeats must be >= 1",
             "out_is_file": "is not a folder"}
 
@@ -357,7 +357,7 @@ def test_cli_bad_inputs_exit_2_with_one_line(toy, tmp_path, capsys, case) -> Non
     elif case == "missing_data":
         data = str(tmp_path / "nodata")
     elif case == "model_override":
-        extra = ["model.matching.coarse_topk=5"]
+        extra = ["model.transformer.d_model=64"]
     elif case == "frozen_override":
         extra = ["data.neighbor_limits=[9,9,9,9]"]
     elif case == "no_limits":
@@ -377,6 +377,20 @@ def test_cli_bad_inputs_exit_2_with_one_line(toy, tmp_path, capsys, case) -> Non
     else:
         assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_matching_overrides_reach_the_model_and_nothing_else_does(toy, tmp_path) -> None:
+    seen = []
+
+    def capture(model_cfg):
+        seen.append(model_cfg)
+        return StandIn("gt")
+
+    argv = ["--checkpoint", str(toy["run"]), "--data", str(toy["data"]), "--out", str(tmp_path / "o"),
+            "--max-pairs", "1", "model.matching.fine_topk=2", "model.matching.coarse_threshold=0.85"]
+    assert main(argv, model_builder=capture) == 0
+    assert (seen[0].matching.fine_topk, seen[0].matching.coarse_threshold) == (2, 0.85)
+    assert seen[0].transformer == load_config("base").model.transformer  # the rest is the checkpoint's
 
 
 def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, monkeypatch) -> None:

@@ -1,10 +1,11 @@
 """Evaluator: a checkpoint on a prepared split with the 2D3D-MATR protocol (reference section 5.2).
 
 ``fsi2p eval --checkpoint CKPT --data DIR [--split test] --out DIR [--pnp opencv|poselib] [--repeats N] [--seed S]
-[--max-pairs N] [--device auto|cpu|cuda] [eval.*=value | data.*=value ...]``
+[--max-pairs N] [--device auto|cpu|cuda] [eval.*=value | data.*=value | model.matching.*=value ...]``
 
 - CKPT: a checkpoint folder, its ``model.safetensors``, or a run folder (-> ``checkpoints/last``). The config stored in
-  the weights decides the model and the data pipeline; overrides may change only ``eval.*`` and ``data.*`` keys, and
+  the weights decides the model and the data pipeline; overrides may change only ``eval.*``, ``data.*`` and the
+  inference-only ``model.matching.*`` keys (coarse/fine top-k, thresholds, patch correspondences), and
   never the point pyramid (``data.neighbor_limits``, ``num_stages``, ``voxel_size``, ``radius_factor``): the
   neighbour limits are the checkpoint's own, never recalibrated.
 - Data: the split as the config says, without augmentation, with ``data.test_max_points`` and the overlap filter,
@@ -69,7 +70,8 @@ from fsi2p.geometry.report import default_settings, write_report
 from fsi2p.models.analysis import DepthDistribution, depth_distribution, mmd
 from fsi2p.records import Correspondences, Registration
 
-OVERRIDABLE_SECTIONS = ("eval", "data")
+# Inference-only settings: the matching's top-k / thresholds touch no weight (the reference sets them per dataset).
+OVERRIDABLE_PREFIXES = ("eval.", "data.", "model.matching.")
 # The point pyramid is part of the model (KPConv radii, neighbour counts it was trained with).
 FROZEN_KEYS = ("data.neighbor_limits", "data.num_stages", "data.voxel_size", "data.radius_factor")
 PAIRS_DIR = "pairs"
@@ -88,12 +90,12 @@ MMD_MAX_SAMPLES = 512  # per side and pair: 512 x 512 kernel matrices keep the M
 
 
 def check_overrides(overrides: list[str] | tuple[str, ...]) -> None:
-    """Only ``eval.*`` / ``data.*`` keys, and none of :data:`FROZEN_KEYS`."""
+    """Only ``eval.*`` / ``data.*`` / ``model.matching.*`` keys, and none of :data:`FROZEN_KEYS`."""
     for item in overrides:
         key = item.split("=", 1)[0].strip()
-        if key.split(".", 1)[0] not in OVERRIDABLE_SECTIONS or "." not in key:
-            raise FsI2PError(f"override {item!r}: fsi2p eval may change only eval.* and data.* keys "
-                             f"(the model comes from the checkpoint)")
+        if not key.startswith(OVERRIDABLE_PREFIXES) or key in OVERRIDABLE_PREFIXES:
+            raise FsI2PError(f"override {item!r}: fsi2p eval may change only eval.*, data.* and model.matching.* "
+                             f"keys (the rest of the model comes from the checkpoint)")
         if key in FROZEN_KEYS:
             raise FsI2PError(f"override {item!r}: {key} is fixed by the checkpoint (the model was trained with it)")
 
@@ -101,7 +103,7 @@ def check_overrides(overrides: list[str] | tuple[str, ...]) -> None:
 def eval_config(cfg: Config, *, data_root: str | os.PathLike, split: str | None = None,
                 pnp_backend: str | None = None, repeats: int | None = None, seed: int | None = None,
                 overrides: list[str] | tuple[str, ...] = ()) -> tuple[Config, str]:
-    """The checkpoint's config with ``overrides`` (eval.* / data.*), then the explicit arguments on top.
+    """The checkpoint's config with ``overrides`` (eval.* / data.* / model.matching.*), then the explicit arguments.
 
     Returns (config, split). Raises FsI2PError on a bad value or when the checkpoint has no neighbour limits.
     """
@@ -794,7 +796,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-pairs", type=int, default=None, help="evaluate only the first N pairs")
     parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="eval.* / data.* overrides, e.g. eval.num_correspondences=500 data.num_workers=0")
+                        help="eval.* / data.* / model.matching.* overrides, e.g. eval.num_correspondences=500 "
+                        "model.matching.fine_topk=2 data.num_workers=0")
     _accept_overrides_anywhere(parser)
 
 

@@ -162,6 +162,10 @@ class LossConfig:
     reference_overlap_bug: bool = False  # True = negatives from min_overlap, as the reference code does
 
 
+# Settings that change inference only (no weight depends on them): a trained model's file may carry new values
+# (``fsi2p export``), and an evaluation may override them. The reference sets its matching numbers per dataset.
+INFERENCE_PREFIXES = ("eval.", "model.matching.")
+
 # Flat loss keys of configs written before the loss sections were nested: read as their new names.
 LEGACY_KEYS = {f"model.loss.{level}_{f.name}": f"model.loss.{level}.{f.name}"
                for level, section in (("coarse", CoarseLossConfig), ("fine", FineLossConfig))

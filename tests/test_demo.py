@@ -129,12 +129,16 @@ def test_export_half_keeps_config_and_halves_the_file(toy_ckpt, tmp_path, capsys
     assert next(reg.model.parameters()).dtype == torch.float32
 
 
-def test_export_stores_eval_settings(toy_ckpt, tmp_path):
+def test_export_stores_eval_and_matching_settings(toy_ckpt, tmp_path):
     from fsi2p.engine import checkpoint as ckpt
 
     out = tmp_path / "tuned.safetensors"
-    assert cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(out), "eval.reprojection_error=20"]) == 0
-    assert ckpt.read_config(out).eval.reprojection_error == 20.0
+    assert cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(out), "eval.reprojection_error=20",
+                     "model.matching.num_correspondences=256"]) == 0
+    cfg = ckpt.read_config(out)
+    assert (cfg.eval.reprojection_error, cfg.model.matching.num_correspondences) == (20.0, 256)
+    reg = api.Registrator.from_checkpoint(out, device="cpu")
+    assert reg.model.cfg.matching.num_correspondences == 256  # the model built from the file uses them
     assert len(ckpt.read_metadata(out)["exported_from"].split("/")) <= 3  # the last path parts only
 
 
@@ -146,7 +150,7 @@ def test_export_user_errors(toy_ckpt, tmp_path, out, message, capsys):
     assert rc == 2 and message in err and err.count("\n") == 1
     rc = cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(tmp_path / "x.safetensors"), "data.root=x"])
     err = capsys.readouterr().err
-    assert rc == 2 and "eval.* overrides only" in err and err.count("\n") == 1
+    assert rc == 2 and "eval.* and model.matching.* overrides only" in err and err.count("\n") == 1
 
 
 def test_demo_seen_rooms_protocol_renders_the_test_sequence(toy_ckpt, tmp_path, capsys, monkeypatch):

@@ -56,7 +56,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Subset
 
-from fsi2p.config import Config, apply_overrides
+from fsi2p.config import INFERENCE_PREFIXES, Config, apply_overrides
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, solve_correspondences
 from fsi2p.engine.train import (DataSource, SeededDataset, _accept_overrides_anywhere, default_data_source,
@@ -70,8 +70,7 @@ from fsi2p.geometry.report import default_settings, write_report
 from fsi2p.models.analysis import DepthDistribution, depth_distribution, mmd
 from fsi2p.records import Correspondences, Registration
 
-# Inference-only settings: the matching's top-k / thresholds touch no weight (the reference sets them per dataset).
-OVERRIDABLE_PREFIXES = ("eval.", "data.", "model.matching.")
+OVERRIDABLE_PREFIXES = ("data.", *INFERENCE_PREFIXES)
 # The point pyramid is part of the model (KPConv radii, neighbour counts it was trained with).
 FROZEN_KEYS = ("data.neighbor_limits", "data.num_stages", "data.voxel_size", "data.radius_factor")
 PAIRS_DIR = "pairs"

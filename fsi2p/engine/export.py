@@ -4,8 +4,9 @@ The output is ``model.safetensors`` alone (weights + the config JSON in its meta
 without optimizer/scheduler/RNG state. ``--half`` stores floating-point tensors as fp16 (half the size); they are
 cast back to the model's dtype on load, so ``fsi2p eval`` / ``register`` take the file as it is. This is how
 ``fsi2p/assets/demo.safetensors`` was made. Paths of the training machine are not kept (``data.root`` and
-``train.init_checkpoint`` become null; the source is recorded by its last three path parts), and ``eval.*`` overrides
-(for example a RANSAC threshold chosen on the validation split) become the file's inference settings.
+``train.init_checkpoint`` become null; the source is recorded by its last three path parts), and ``eval.*`` /
+``model.matching.*`` overrides (for example a RANSAC threshold or a number of patch correspondences chosen on the
+validation split) become the file's inference settings.
 """
 
 from __future__ import annotations
@@ -19,15 +20,15 @@ from fsi2p.errors import FsI2PError
 
 def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = False,
                    overrides: list[str] | tuple[str, ...] = ()) -> Path:
-    """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``; ``eval.*`` overrides
-    applied); returns ``dst``."""
-    from fsi2p.config import apply_overrides
+    """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``; ``eval.*`` /
+    ``model.matching.*`` overrides applied); returns ``dst``."""
+    from fsi2p.config import INFERENCE_PREFIXES, apply_overrides
     from fsi2p.engine import checkpoint as ckpt
     from fsi2p.engine.checkpoint import find_weights
 
-    bad = [o for o in overrides if not o.startswith("eval.")]
+    bad = [o for o in overrides if not o.startswith(INFERENCE_PREFIXES)]
     if bad:
-        raise FsI2PError(f"export takes eval.* overrides only, got {', '.join(bad)}")
+        raise FsI2PError(f"export takes eval.* and model.matching.* overrides only, got {', '.join(bad)}")
     weights = find_weights(src)
     state, cfg = ckpt.load_weights(weights)
     cfg = apply_overrides(cfg, ["data.root=null", "train.init_checkpoint=null", *overrides])
@@ -42,8 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="model.safetensors, checkpoint folder or run folder")
     parser.add_argument("--out", required=True, help="output .safetensors file")
     parser.add_argument("--half", action="store_true", help="store floating-point weights as fp16")
-    parser.add_argument("overrides", nargs="*", metavar="eval.key=value",
-                        help="inference settings stored with the weights, e.g. eval.reprojection_error=20")
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="inference settings stored with the weights (eval.* / model.matching.*), e.g. "
+                             "eval.reprojection_error=20 model.matching.num_correspondences=256")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -391,6 +391,8 @@ def test_matching_overrides_reach_the_model_and_nothing_else_does(toy, tmp_path)
     assert main(argv, model_builder=capture) == 0
     assert (seen[0].matching.fine_topk, seen[0].matching.coarse_threshold) == (2, 0.85)
     assert seen[0].transformer == load_config("base").model.transformer  # the rest is the checkpoint's
+    settings = json.loads((tmp_path / "o" / "metrics.json").read_text())["settings"]
+    assert settings["matching"]["fine_topk"] == 2 and settings["matching"]["num_correspondences"] == 96
 
 
 def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, monkeypatch) -> None:

@@ -47,7 +47,7 @@ import re
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -732,7 +732,7 @@ def report_settings(run: EvalRun) -> dict[str, Any]:
         checkpoint=run.checkpoint, weights=str(run.weights_file), config=run.cfg.name,
         checkpoint_step=run.meta.get("fsi2p.step"), checkpoint_epoch=run.meta.get("fsi2p.epoch"),
         split=run.split, repeats=e.repeats, seeds=run.seeds, num_correspondences=e.num_correspondences,
-        max_pairs=run.max_pairs, device=str(run.device),
+        max_pairs=run.max_pairs, device=str(run.device), matching=asdict(run.cfg.model.matching),
         data={"root": run.data_root, "format": d.format, "image_size": d.image_size,
               "test_max_points": d.test_max_points, "overlap_threshold": d.overlap_threshold,
               "neighbor_limits": d.neighbor_limits, "grayscale": d.grayscale, "depth_limit": d.depth_limit,

@@ -34,11 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from fsi2p.engine.inference import solve_correspondences
+from pnp_rescore import eval_protocol, pair_successes
+
 from fsi2p.geometry import se3
-from fsi2p.geometry.camera import pixel_scale, project, scaled_radius
-from fsi2p.geometry.metrics import inlier_mask, rmse_from_moments
-from fsi2p.records import Correspondences
+from fsi2p.geometry.camera import project, scaled_radius
+from fsi2p.geometry.metrics import inlier_mask
 
 RESIDUAL_PX = (3.0, 5.0, 8.0)
 TOP_FRACTIONS = (0.1, 0.25, 0.5)
@@ -167,12 +167,9 @@ def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: in
 
 def oracle_summary(files: list[Path], settings: dict[str, Any]) -> dict[str, Any]:
     """RR (mean over pairs and the eval's seeds) of PnP on all matches vs on the 5-cm inliers only."""
-    pnp, data = settings["pnp"], settings["data"]
+    protocol = eval_protocol(settings)
     # the evaluator's own scaling (with its floor), at the width the evaluation ran at
-    threshold = scaled_radius(pnp["reprojection_error_px"],
-                              pixel_scale(data["image_size"][1], data.get("pixel_reference_width")))
-    rr_max = settings["thresholds"]["rr_rmse_m"]
-    seeds = [int(s) for s in settings.get("seeds") or [pnp["seed"]]]
+    threshold = scaled_radius(protocol["reprojection_error_px"], protocol["scale"])
     rr: dict[str, list[float]] = {"all": [], "inliers_only": []}
     for f in files:
         d = np.load(f)
@@ -180,20 +177,9 @@ def oracle_summary(files: list[Path], settings: dict[str, Any]) -> dict[str, Any
             raise SystemExit(f"error: {f}: no cloud moments (evaluate again with this fsi2p version for --oracle)")
         keep = {"all": np.ones(len(d["corr_points"]), bool), "inliers_only": protocol_inliers(d)}
         for name, mask in keep.items():
-            if mask.sum() < 4:
-                rr[name].append(0.0)
-                continue
-            corr = Correspondences(pixels=d["corr_pixels"][mask].astype(np.float64),
-                                   points=d["corr_points"][mask].astype(np.float64),
-                                   scores=d["corr_scores"][mask].astype(np.float64))
-            ok = []
-            for seed in seeds:
-                reg = solve_correspondences(corr, d["K"], pnp_backend=pnp["backend"], iterations=pnp["max_iterations"],
-                                            reprojection_error=threshold, confidence=pnp["confidence"], seed=seed)
-                ok.append(reg.success and rmse_from_moments(reg.transform, d["T_gt"], d["cloud_mean"],
-                                                            d["cloud_second_moment"]) < rr_max)
+            ok, _ = pair_successes(d, mask, protocol["backend"], threshold, protocol)
             rr[name].append(float(np.mean(ok)))
-    return {"backend": pnp["backend"], "threshold_px": threshold, "seeds": seeds,
+    return {"backend": protocol["backend"], "threshold_px": threshold, "seeds": protocol["seeds"],
             "rr_all": float(np.mean(rr["all"])), "rr_inliers_only": float(np.mean(rr["inliers_only"]))}
 
 

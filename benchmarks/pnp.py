@@ -1,11 +1,12 @@
-"""PnP-RANSAC backends side by side: OpenCV (the paper's evaluation settings) vs PoseLib on the SAME matches.
+"""PnP-RANSAC backends side by side: OpenCV (the paper's evaluation settings) vs PoseLib vs OpenCV USAC on the SAME
+matches.
 
 Each correspondence set: N cloud points 0.5-4 m in front of a 640x480 camera (K = 585/585/320/240) seen from a
-random pose; inlier pixels get Gaussian noise, outliers get uniformly random pixels. Both backends run with the
+random pose; inlier pixels get Gaussian noise, outliers get uniformly random pixels. All backends run with the
 paper's settings (50000 iterations, 8 px, confidence 0.99, P3P for OpenCV) in alternating order on every set.
 
 Reported per outlier level: median time per solve, success rate (RRE < 5 deg and RTE < 0.1 m), median RRE/RTE
-over successes, and the PoseLib speed-up = OpenCV median time / PoseLib median time.
+over successes, and the PoseLib (USAC) speed-up = OpenCV median time / PoseLib (USAC) median time.
 
     python benchmarks/pnp.py            # 20 sets x 500 matches at 50/70/90 % outliers
     python benchmarks/pnp.py --quick    # 5 sets, for a smoke run
@@ -54,7 +55,7 @@ def make_set(rng: np.random.Generator, n: int, outlier_ratio: float, noise_px: f
 
 
 def run_level(outlier_ratio: float, args: argparse.Namespace, rng: np.random.Generator) -> dict:
-    """Both backends on ``args.sets`` sets at one outlier ratio; order alternates per set to share CPU noise."""
+    """Every backend on ``args.sets`` sets at one outlier ratio; order alternates per set to share CPU noise."""
     raw = {b: {"time_s": [], "success": [], "rre": [], "rte": [], "inliers": []} for b in PNP_BACKENDS}
     sets = [make_set(rng, args.n, outlier_ratio, args.noise) for _ in range(args.sets)]
     bar = tqdm(sets, desc=f"{int(round(outlier_ratio * 100))}% outliers", disable=not sys.stderr.isatty())
@@ -87,6 +88,7 @@ def run_level(outlier_ratio: float, args: argparse.Namespace, rng: np.random.Gen
             "times_s": d["time_s"],
         }
     out["poselib_speedup"] = out["opencv"]["median_time_s"] / out["poselib"]["median_time_s"]
+    out["usac_speedup"] = out["opencv"]["median_time_s"] / out["usac"]["median_time_s"]
     return out
 
 
@@ -111,6 +113,13 @@ def render_markdown(result: dict) -> str:
                      f"{p['median_time_s'] * 1e3:.1f} | {lv['poselib_speedup']:.1f}x | "
                      f"{o['success_rate'] * 100:.0f} % | {p['success_rate'] * 100:.0f} % | "
                      f"{_deg(o['median_rre_deg_success'])} | {_deg(p['median_rre_deg_success'])} |")
+    lines += ["", "OpenCV's USAC (`usac`: MSAC score, inner + iterated local optimisation), same sets:", "",
+              "| outliers | USAC median time (ms) | speed-up vs OpenCV | USAC success | USAC median RRE (deg) |",
+              "|---:|---:|---:|---:|---:|"]
+    for lv in result["levels"]:
+        u = lv["usac"]
+        lines.append(f"| {lv['outlier_ratio'] * 100:.0f} % | {u['median_time_s'] * 1e3:.1f} | {lv['usac_speedup']:.1f}x | "
+                     f"{u['success_rate'] * 100:.0f} % | {_deg(u['median_rre_deg_success'])} |")
     t = result["target"]
     lines += ["", f"Target (issue 5): PoseLib >= 10x faster than OpenCV at {t['outlier_ratio'] * 100:.0f} % outliers "
               f"with success rate >= OpenCV's: **{'holds' if t['holds'] else 'does not hold'}** "

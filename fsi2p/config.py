@@ -280,7 +280,7 @@ class TrainConfig:
 class EvalConfig:
     """Evaluation protocol (reference 5)."""
 
-    pnp_backend: Literal["opencv", "poselib"] = "opencv"
+    pnp_backend: Literal["opencv", "poselib", "usac"] = "opencv"
     pnp_iterations: int = 50000
     reprojection_error: float = 8.0  # pixels
     confidence: float = 0.99

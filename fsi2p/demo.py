@@ -70,9 +70,11 @@ def render_seen_rooms_test(raw: Path, rooms: int = DEMO_ROOMS) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from fsi2p.geometry.pnp import PNP_BACKENDS
+
     parser.add_argument("--out", default="out/demo", help="output folder (replaced if it holds an earlier demo)")
     parser.add_argument("--seed", type=int, default=0, help="synthetic scene seed (also the RANSAC seed)")
-    parser.add_argument("--pnp", choices=("poselib", "opencv"), default="poselib", help="PnP backend")
+    parser.add_argument("--pnp", choices=PNP_BACKENDS, default="poselib", help="PnP backend")
     parser.add_argument("--checkpoint", default=None, help="model to register with (default: the shipped one)")
     parser.add_argument("--data", default=None,
                         help="raw 7-Scenes-style folder (e.g. ../shared/data/sun3d-office) instead of synthetic rooms")

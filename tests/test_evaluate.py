@@ -25,6 +25,7 @@ from fsi2p.engine.evaluate import (camera_points_at, camera_points_at_ref, coars
 from fsi2p.engine.inference import register_batch, select_correspondences, solve_correspondences
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.metrics import rmse_from_moments
+from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.records import Correspondences
 
 LIMITS = [24, 24, 24, 24]
@@ -195,7 +196,7 @@ def test_select_correspondences_topk_and_errors() -> None:
     assert coarse_precision({"coarse_img_idx": [0], "coarse_pcd_idx": [5]}) is None
 
 
-@pytest.mark.parametrize("backend", ["opencv", "poselib"])
+@pytest.mark.parametrize("backend", PNP_BACKENDS)
 def test_solve_correspondences_seeds_and_inlier_order(backend) -> None:
     rng = np.random.default_rng(0)
     K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])

@@ -246,11 +246,13 @@ def check(data: str | Path, split: str = "test", max_pairs: int | None = None, p
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from fsi2p.geometry.pnp import PNP_BACKENDS
+
     parser.add_argument("--data", required=True, help="prepared dataset (holds data/ and metadata/)")
     parser.add_argument("--split", default="test", help="metadata split to check (train, val, test, ...)")
     parser.add_argument("--max-pairs", type=int, default=None, help="check at most this many (evenly spaced) pairs")
     parser.add_argument("--no-pnp", action="store_true", help="skip PnP on ground-truth correspondences")
-    parser.add_argument("--pnp-backend", choices=("opencv", "poselib"), default="poselib",
+    parser.add_argument("--pnp-backend", choices=PNP_BACKENDS, default="poselib",
                         help="poselib (default) refines non-linearly; opencv is the paper's evaluation, whose "
                              "EPnP refit degrades on near-planar views")
     parser.add_argument("--tolerance", type=float, default=0.1,

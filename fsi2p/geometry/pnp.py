@@ -1,12 +1,16 @@
 """PnP-RANSAC pose estimation from 2D-3D correspondences (cloud -> camera).
 
-Two backends behind one function:
+Three backends behind one function:
 
 - ``"opencv"``: exactly 2D3D-MATR's evaluation (``registration_with_pnp_ransac``): ``cv2.solvePnPRansac`` with the
   P3P kernel, zero distortion, 50000 iterations, 8 px threshold and OpenCV's default confidence 0.99; OpenCV then
   refits EPnP on the inliers. The paper's numbers come from this backend.
 - ``"poselib"``: PoseLib's LO-RANSAC (P3P minimal solver + non-linear refinement), with the same threshold,
   iteration cap and success probability. Much faster at high outlier ratios (see ``benchmarks/pnp.py``).
+- ``"usac"``: OpenCV's USAC framework (Barath et al.'s MSAC scoring + inner and iterated local optimisation +
+  covariance polishing) through the same ``cv2.solvePnPRansac`` entry point: MSAC scores a hypothesis by its
+  truncated squared residuals rather than its inlier count, and local optimisation re-fits every new best pose on its
+  inliers. Chosen on validation splits (docs/results.md, "Which PnP-RANSAC"); not the paper's protocol.
 
 Pixels are (u, v) = (x, y) (docs/conventions.md), which is OpenCV's and PoseLib's order: nothing is swapped.
 """
@@ -24,7 +28,7 @@ from fsi2p.geometry.camera import validate_intrinsics
 from fsi2p.geometry.se3 import make_transform
 from fsi2p.records import Registration
 
-PNP_BACKENDS = ("opencv", "poselib")
+PNP_BACKENDS = ("opencv", "poselib", "usac")
 MIN_CORRESPONDENCES = 4  # OpenCV's P3P-RANSAC asserts at least 4 points; the reference skips PnP below 4.
 
 
@@ -62,6 +66,8 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, backend: st
         reg = failed_registration(m)
     elif backend == "opencv":
         reg = _solve_opencv(pixels, points, K, max_iterations, reprojection_error, confidence, seed)
+    elif backend == "usac":
+        reg = _solve_usac(pixels, points, K, max_iterations, reprojection_error, confidence, seed)
     else:
         reg = _solve_poselib(pixels, points, K, max_iterations, reprojection_error, confidence, seed)
     reg.timings["pnp"] = time.perf_counter() - start
@@ -102,6 +108,36 @@ def _solve_opencv(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, max_ite
     except cv2.error:
         # Degenerate input (e.g. all points identical) makes OpenCV assert; that is a failed registration.
         return failed_registration(m)
+    return _opencv_registration(m, ok, rvec, tvec, inlier_idx)
+
+
+def _solve_usac(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, max_iterations: int,
+                reprojection_error: float, confidence: float, seed: int | None) -> Registration:
+    """OpenCV USAC: uniform P3P sampling, MSAC score, inner + iterated LO, covariance polisher (``cv2.UsacParams``).
+
+    The seed goes to USAC's own generator (``randomGeneratorState``), so unlike classic OpenCV RANSAC it needs no
+    input permutation.
+    """
+    m = pixels.shape[0]
+    params = cv2.UsacParams()
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.score = cv2.SCORE_METHOD_MSAC
+    params.loMethod = cv2.LOCAL_OPTIM_INNER_AND_ITER_LO
+    params.final_polisher = cv2.COV_POLISHER
+    params.threshold = float(reprojection_error)
+    params.confidence = float(confidence)
+    params.maxIterations = int(max_iterations)
+    params.randomGeneratorState = int(seed) if seed is not None else int(np.random.default_rng().integers(0, 2**31 - 1))
+    try:
+        ok, _, rvec, tvec, inlier_idx = cv2.solvePnPRansac(points, pixels, K, np.zeros((4, 1)), params=params)
+    except cv2.error:
+        return failed_registration(m)
+    return _opencv_registration(m, ok, rvec, tvec, inlier_idx)
+
+
+def _opencv_registration(m: int, ok: bool, rvec: np.ndarray | None, tvec: np.ndarray | None,
+                         inlier_idx: np.ndarray | None) -> Registration:
+    """A :class:`Registration` from ``cv2.solvePnPRansac``'s outputs (both OpenCV backends return the same)."""
     inliers = np.zeros(m, dtype=bool)
     if inlier_idx is not None:
         inliers[np.asarray(inlier_idx, dtype=np.int64).reshape(-1)] = True

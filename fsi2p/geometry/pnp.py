@@ -7,10 +7,11 @@ Three backends behind one function:
   refits EPnP on the inliers. The paper's numbers come from this backend.
 - ``"poselib"``: PoseLib's LO-RANSAC (P3P minimal solver + non-linear refinement), with the same threshold,
   iteration cap and success probability. Much faster at high outlier ratios (see ``benchmarks/pnp.py``).
-- ``"usac"``: OpenCV's USAC framework (Barath et al.'s MSAC scoring + inner and iterated local optimisation +
-  covariance polishing) through the same ``cv2.solvePnPRansac`` entry point: MSAC scores a hypothesis by its
-  truncated squared residuals rather than its inlier count, and local optimisation re-fits every new best pose on its
-  inliers. Chosen on validation splits (docs/results.md, "Which PnP-RANSAC"); not the paper's protocol.
+- ``"usac"``: OpenCV's USAC (Ivashechkin, Barath and Matas's implementation of the USAC framework) through the same
+  ``cv2.solvePnPRansac`` entry point: MSAC scoring (Torr and Zisserman: a hypothesis is scored by its truncated
+  squared residuals rather than its inlier count), inner and iterated local optimisation (every new best pose is
+  re-fitted on its inliers) and a covariance polisher. Not the paper's protocol; chosen on validation splits
+  (docs/results.md, "Which PnP-RANSAC").
 
 Pixels are (u, v) = (x, y) (docs/conventions.md), which is OpenCV's and PoseLib's order: nothing is swapped.
 """

@@ -114,7 +114,7 @@ def _solve_opencv(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, max_ite
 
 def _solve_usac(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, max_iterations: int,
                 reprojection_error: float, confidence: float, seed: int | None) -> Registration:
-    """OpenCV USAC: uniform P3P sampling, MSAC score, inner + iterated LO, covariance polisher (``cv2.UsacParams``).
+    """OpenCV USAC: uniform sampling, MSAC score, inner + iterated LO, covariance polisher (``cv2.UsacParams``).
 
     The seed goes to USAC's own generator (``randomGeneratorState``), so unlike classic OpenCV RANSAC it needs no
     input permutation.

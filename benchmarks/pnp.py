@@ -118,8 +118,9 @@ def render_markdown(result: dict) -> str:
               "|---:|---:|---:|---:|---:|"]
     for lv in result["levels"]:
         u = lv["usac"]
-        lines.append(f"| {lv['outlier_ratio'] * 100:.0f} % | {u['median_time_s'] * 1e3:.1f} | {lv['usac_speedup']:.1f}x | "
-                     f"{u['success_rate'] * 100:.0f} % | {_deg(u['median_rre_deg_success'])} |")
+        lines.append(f"| {lv['outlier_ratio'] * 100:.0f} % | {u['median_time_s'] * 1e3:.1f} | "
+                     f"{lv['usac_speedup']:.1f}x | {u['success_rate'] * 100:.0f} % | "
+                     f"{_deg(u['median_rre_deg_success'])} |")
     t = result["target"]
     lines += ["", f"Target (issue 5): PoseLib >= 10x faster than OpenCV at {t['outlier_ratio'] * 100:.0f} % outliers "
               f"with success rate >= OpenCV's: **{'holds' if t['holds'] else 'does not hold'}** "

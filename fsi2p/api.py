@@ -347,7 +347,8 @@ class Registrator:
         """Register one pair.
 
         image: (H, W, 3) uint8 RGB (or (H, W) grey), any size. cloud: (N, 3) metres, own frame. K: (3, 3) of
-        ``image``. depth: (H, W) metres aligned with ``image`` (0 = invalid) or None. pnp: "poselib" | "opencv" | "usac".
+        ``image``. depth: (H, W) metres aligned with ``image`` (0 = invalid) or None.
+        pnp: "poselib" | "opencv" | "usac".
         seed: PnP RANSAC seed and the cloud subsampling seed; same inputs + seed give the same result.
         """
         from fsi2p.engine.train import seeded

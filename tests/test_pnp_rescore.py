@@ -66,7 +66,8 @@ def test_writes_json_and_markdown_with_ratios(eval_dir, tmp_path):
     assert pr.main(["--evals", str(eval_dir), "--estimators", "opencv@8", "usac@8", "--out", str(out)]) == 0
     data = json.loads(out.with_suffix(".json").read_text())
     assert [r["estimator"] for r in data["results"][0]["rows"]] == ["opencv@8", "usac@8"]
-    assert "| usac@8 | 3.20 | 75.0 ± 0.0 | 75.0 75.0 | s1 50.0, s2 100.0 | 1.00 |" in out.with_suffix(".md").read_text()
+    row = "| usac@8 | 3.20 | 75.0 ± 0.0 | 75.0 75.0 | s1 50.0, s2 100.0 | 1.00 |"
+    assert row in out.with_suffix(".md").read_text()
 
 
 @pytest.mark.parametrize("spec", ["ransac@8", "usac@x", "usac@-1"])

@@ -81,6 +81,11 @@ def failed_registration(num_correspondences: int) -> Registration:
                         success=False)
 
 
+def _solver_seed(seed: int | None) -> int:
+    """The seed handed to a solver's own generator (USAC, PoseLib); None draws a fresh one."""
+    return int(seed) if seed is not None else int(np.random.default_rng().integers(0, 2**31 - 1))
+
+
 def _validate_inputs(pixels: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) and (M, 3) float64 C-contiguous copies, or FsI2PError on bad shape / non-finite values."""
     pixels = np.ascontiguousarray(pixels, dtype=np.float64)
@@ -128,7 +133,7 @@ def _solve_usac(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, max_itera
     params.threshold = float(reprojection_error)
     params.confidence = float(confidence)
     params.maxIterations = int(max_iterations)
-    params.randomGeneratorState = int(seed) if seed is not None else int(np.random.default_rng().integers(0, 2**31 - 1))
+    params.randomGeneratorState = _solver_seed(seed)
     try:
         ok, _, rvec, tvec, inlier_idx = cv2.solvePnPRansac(points, pixels, K, np.zeros((4, 1)), params=params)
     except cv2.error:
@@ -172,7 +177,7 @@ def _solve_poselib(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, max_it
         "max_iterations": int(max_iterations),
         "min_iterations": min(1000, int(max_iterations)),
         "success_prob": float(confidence),
-        "seed": int(seed) if seed is not None else int(np.random.default_rng().integers(0, 2**31 - 1)),
+        "seed": _solver_seed(seed),
     }
     try:
         pose, info = poselib.estimate_absolute_pose(pixels, points, poselib_camera(K), ransac_opt, {})

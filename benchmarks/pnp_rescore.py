@@ -80,15 +80,16 @@ def pair_successes(d: Any, mask: np.ndarray, backend: str, threshold: float, pro
 
 
 def load_pairs(eval_dir: Path) -> tuple[list[tuple[str, Any]], dict[str, Any]]:
-    """[(scene, npz)] of an evaluation folder (sorted) and its settings; exits with one line when unusable."""
+    """[(scene, arrays)] of an evaluation folder (sorted) and its settings; exits with one line when unusable."""
     metrics = eval_dir / "metrics.json"
     if not metrics.is_file():
         raise SystemExit(f"error: {eval_dir}: no metrics.json (not an fsi2p eval --out folder)")
     settings = json.loads(metrics.read_text())["settings"]
     pairs = []
     for f in sorted((eval_dir / "pairs").glob("*/*.npz")):
-        d = np.load(f)
-        if "cloud_mean" not in d.files:
+        with np.load(f) as z:  # read every array once: an NpzFile decompresses a member on each access
+            d = {k: z[k] for k in z.files}
+        if "cloud_mean" not in d:
             raise SystemExit(f"error: {f}: no cloud moments (evaluate again with this fsi2p version)")
         pairs.append((str(d["scene"]), d))
     if not pairs:
@@ -123,8 +124,9 @@ def rescore(eval_dir: Path, estimators: list[tuple[str, float]]) -> dict[str, An
 
 def markdown(results: list[dict[str, Any]], command: str) -> str:
     lines = ["# Which PnP-RANSAC: the same correspondences, re-solved", "", f"`{command}`", "",
-             "RR: scene-balanced, mean ± population std over the evaluation's RANSAC seeds. Thresholds are pixels at "
-             "the reference width (the evaluation's scaled px in brackets). Ratio: RR over the first estimator's.", ""]
+             "RR: scene-balanced, mean ± population std over the evaluation's RANSAC seeds. An estimator's threshold "
+             "is in pixels at the reference width; the px column is that threshold at the width the evaluation ran "
+             "at. Ratio: RR over the first estimator's.", ""]
     for r in results:
         lines += [f"## {r['eval']} ({r['split']}, {r['pairs']} pairs, {r['scenes']} scene(s), seeds "
                   f"{r['seeds'][0]}..{r['seeds'][-1]}; evaluated with {r['evaluated_with']})", "",

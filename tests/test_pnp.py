@@ -126,3 +126,13 @@ def test_bad_inputs_raise_user_errors():
         solve_pnp(pixels, cloud, np.eye(4))
     with pytest.raises(FsI2PError, match="confidence"):
         solve_pnp(pixels, cloud, K, confidence=1.0)
+
+
+def test_config_accepts_exactly_the_pnp_backends():
+    """eval.pnp_backend's Literal is spelled out in the config (which does not import geometry): keep it in step."""
+    import typing
+
+    from fsi2p.config import EvalConfig
+    from fsi2p.geometry.pnp import PNP_BACKENDS
+
+    assert typing.get_args(typing.get_type_hints(EvalConfig)["pnp_backend"]) == PNP_BACKENDS

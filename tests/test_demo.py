@@ -142,6 +142,38 @@ def test_export_stores_eval_and_matching_settings(toy_ckpt, tmp_path):
     assert len(ckpt.read_metadata(out)["exported_from"].split("/")) <= 3  # the last path parts only
 
 
+def test_export_averages_checkpoints_of_one_model(toy_ckpt, tmp_path, capsys):
+    from fsi2p.engine import checkpoint as ckpt
+
+    state, cfg = ckpt.load_weights(toy_ckpt)
+    shifted = {k: v + 1.0 if v.is_floating_point() else v for k, v in state.items()}
+    other = ckpt.save_weights(tmp_path / "b.safetensors", shifted, cfg)
+    third = ckpt.save_weights(tmp_path / "c.safetensors", {k: v + 2.0 if v.is_floating_point() else v
+                                                            for k, v in state.items()}, cfg)
+    out = tmp_path / "avg.safetensors"
+    assert cli.main(["export", "--checkpoint", str(toy_ckpt), str(other), str(third), "--out", str(out)]) == 0
+    assert "the average of 3" in capsys.readouterr().out
+    avg, cfg_avg = ckpt.load_weights(out)
+    for k, v in state.items():  # (x + (x + 1) + (x + 2)) / 3 = x + 1, in the input's dtype
+        if v.is_floating_point():
+            assert avg[k].dtype == v.dtype and torch.allclose(avg[k], v + 1.0, atol=1e-6)
+    assert "uniform mean of 3" in ckpt.read_metadata(out)["averaged"]
+    assert cfg_avg.model == cfg.model
+    api.Registrator.from_checkpoint(out, device="cpu")  # the average loads as a model
+
+
+def test_export_refuses_to_average_different_models(toy_ckpt, tmp_path, capsys):
+    from fsi2p.engine import checkpoint as ckpt
+
+    state, cfg = ckpt.load_weights(toy_ckpt)
+    name = next(k for k, v in state.items() if v.is_floating_point())
+    fewer = ckpt.save_weights(tmp_path / "fewer.safetensors", {k: v for k, v in state.items() if k != name}, cfg)
+    out = tmp_path / "avg.safetensors"
+    rc = cli.main(["export", "--checkpoint", str(toy_ckpt), str(fewer), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "not the same model" in err and err.count("\n") == 1 and not out.exists()
+
+
 @pytest.mark.parametrize("out, message", [("w.pt", "must end in .safetensors"), ("dir.safetensors", "is a folder")])
 def test_export_user_errors(toy_ckpt, tmp_path, out, message, capsys):
     (tmp_path / "dir.safetensors").mkdir()

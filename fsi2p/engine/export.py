@@ -7,6 +7,12 @@ cast back to the model's dtype on load, so ``fsi2p eval`` / ``register`` take th
 ``train.init_checkpoint`` become null; the source is recorded by its last three path parts), and ``eval.*`` /
 ``model.matching.*`` overrides (for example a RANSAC threshold or a number of patch correspondences chosen on the
 validation split) become the file's inference settings.
+
+Given several checkpoints, the file holds their uniform average (a weight average along one run's trajectory, as in
+stochastic weight averaging, Izmailov et al. 2018, or a "model soup" of fine-tunes, Wortsman et al. 2022). The
+checkpoints must be of one model: the same tensors and shapes, equal integer tensors, the same ``model`` config;
+the first one's config is kept. The model has no BatchNorm (GroupNorm / LayerNorm only), so nothing needs
+re-estimating after averaging.
 """
 
 from __future__ import annotations
@@ -14,14 +20,47 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fsi2p.errors import FsI2PError
 
+if TYPE_CHECKING:
+    import torch
 
-def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = False,
+
+def _source_name(weights: Path) -> str:
+    """The last three path parts: where a file came from, without the training machine's paths."""
+    return "/".join(weights.resolve().parts[-3:])
+
+
+def average_states(states: list[dict[str, torch.Tensor]], names: list[str]) -> dict[str, torch.Tensor]:
+    """Uniform average of state dicts of one model (accumulated in float64, cast back to the first's dtypes).
+
+    Integer tensors (counters) must be equal in all of them. Raises :class:`FsI2PError` naming the first file that
+    differs in its tensor names, a shape or an integer tensor.
+    """
+    import torch
+
+    first = states[0]
+    total = {k: v.double() if v.is_floating_point() else v for k, v in first.items()}
+    for state, name in zip(states[1:], names[1:]):
+        if set(state) != set(first):
+            raise FsI2PError(f"{name}: other tensors than {names[0]} (not the same model)")
+        for k, v in state.items():
+            if v.shape != first[k].shape:
+                raise FsI2PError(f"{name}: {k} has shape {tuple(v.shape)}, {names[0]} {tuple(first[k].shape)}")
+            if v.is_floating_point():
+                total[k] = total[k] + v.double()
+            elif not torch.equal(v, first[k]):
+                raise FsI2PError(f"{name}: integer tensor {k} differs from {names[0]}'s")
+    n = len(states)
+    return {k: (v / n).to(first[k].dtype) if first[k].is_floating_point() else v for k, v in total.items()}
+
+
+def export_weights(src: str | os.PathLike | list[str | os.PathLike], dst: str | os.PathLike, half: bool = False,
                    overrides: list[str] | tuple[str, ...] = ()) -> Path:
     """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``; ``eval.*`` /
-    ``model.matching.*`` overrides applied); returns ``dst``."""
+    ``model.matching.*`` overrides applied); several sources are averaged (:func:`average_states`). Returns ``dst``."""
     from fsi2p.config import INFERENCE_PREFIXES, apply_overrides
     from fsi2p.engine import checkpoint as ckpt
     from fsi2p.engine.checkpoint import find_weights
@@ -29,18 +68,27 @@ def export_weights(src: str | os.PathLike, dst: str | os.PathLike, half: bool = 
     bad = [o for o in overrides if not o.startswith(INFERENCE_PREFIXES)]
     if bad:
         raise FsI2PError(f"export takes eval.* and model.matching.* overrides only, got {', '.join(bad)}")
-    weights = find_weights(src)
-    state, cfg = ckpt.load_weights(weights)
+    sources = list(src) if isinstance(src, (list, tuple)) else [src]
+    files = [find_weights(s) for s in sources]
+    loaded = [ckpt.load_weights(f) for f in files]
+    state, cfg = loaded[0]
+    meta = {"exported_from": _source_name(files[0])}
+    if len(files) > 1:
+        for (_, other), f in zip(loaded[1:], files[1:]):
+            if other.model != cfg.model:
+                raise FsI2PError(f"{f}: another model config than {files[0]}; only one model's checkpoints average")
+        state = average_states([s for s, _ in loaded], [str(f) for f in files])
+        meta["averaged"] = f"uniform mean of {len(files)}: " + ", ".join(_source_name(f) for f in files)
     cfg = apply_overrides(cfg, ["data.root=null", "train.init_checkpoint=null", *overrides])
     if half:
         state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
-    meta = {"exported_from": "/".join(Path(weights).resolve().parts[-3:]),
-            "dtype": "float16" if half else "as trained"}
+    meta["dtype"] = "float16" if half else "as trained"
     return ckpt.save_weights(dst, state, cfg, extra=meta)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="model.safetensors, checkpoint folder or run folder")
+    parser.add_argument("--checkpoint", required=True, nargs="+",
+                        help="model.safetensors, checkpoint folder or run folder; several of one model are averaged")
     parser.add_argument("--out", required=True, help="output .safetensors file")
     parser.add_argument("--half", action="store_true", help="store floating-point weights as fp16")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
@@ -56,5 +104,6 @@ def run(args: argparse.Namespace) -> int:
         raise FsI2PError(f"--out {out}: is a folder")
     path = export_weights(args.checkpoint, out, half=args.half, overrides=list(args.overrides))
     size = path.stat().st_size / 2**20
-    print(f"wrote {path} ({size:.1f} MiB{', fp16' if args.half else ''})")
+    what = f", the average of {len(args.checkpoint)}" if len(args.checkpoint) > 1 else ""
+    print(f"wrote {path} ({size:.1f} MiB{', fp16' if args.half else ''}{what})")
     return 0

@@ -413,10 +413,33 @@ def test_extra_train_sequences_keep_the_preset_test_and_val_sequences(tmp_path, 
     assert "extra_train_sequences" not in json.loads((tmp_path / "plain" / "synth.json").read_text())
 
 
+def test_extra_train_rooms_keep_the_preset_rooms_and_its_val_and_test_rooms(tmp_path, monkeypatch):
+    # more rooms to generalise from: rooms 3, 4 go to training, rooms 0-2 (train, val, test) are unchanged
+    small = dict(S.BENCHMARK, scenes=3, frames_per_sequence=2, height=24, width=32, train_scenes=[0],
+                 val_scenes=[1], test_scenes=[2])
+    monkeypatch.setattr(S, "BENCHMARK", small)
+    assert main(["synth", "--out", str(tmp_path / "plain"), "--preset", "benchmark"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "more"), "--preset", "benchmark", "--extra-train-rooms", "2"]) == 0
+    plain, more = tmp_path / "plain", tmp_path / "more"
+    for room in ("synth_00", "synth_01", "synth_02"):
+        files = sorted(f for f in (plain / room).rglob("*") if f.is_file())
+        assert files and all((more / f.relative_to(plain)).read_bytes() == f.read_bytes() for f in files), room
+    desc = json.loads((more / "synth.json").read_text())
+    split_of = {sc["name"]: sc["split"] for sc in desc["scene_list"]}
+    assert split_of == {"synth_00": "train", "synth_01": "val", "synth_02": "test", "synth_03": "train",
+                        "synth_04": "train"}
+    assert desc["extra_train_rooms"] == 2 and desc["scenes"] == 5
+    assert (more / "synth_04" / "TrainSplit.txt").read_text() == (plain / "synth_00" / "TrainSplit.txt").read_text()
+    assert "extra_train_rooms" not in json.loads((plain / "synth.json").read_text())
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--preset", "benchmark", "--extra-train-sequences", "1"], "needs --preset seen-rooms"),
     (["--extra-train-sequences", "1"], "needs --preset seen-rooms"),
     (["--preset", "seen-rooms", "--extra-train-sequences", "-1"], "non-negative"),
+    (["--preset", "seen-rooms", "--extra-train-rooms", "1"], "needs --preset benchmark"),
+    (["--extra-train-rooms", "1"], "needs --preset benchmark"),
+    (["--preset", "benchmark", "--extra-train-rooms", "-1"], "non-negative"),
 ])
 def test_extra_train_sequences_refused_where_they_do_not_apply(tmp_path, capsys, argv, message):
     out = tmp_path / "x"

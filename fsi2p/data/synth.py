@@ -302,7 +302,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
              height: int = 480, width: int = 640, sequences: int = 2, noise: bool = True, progress: bool = True,
              workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None,
              sequence_splits: dict[str, list[int]] | None = None, first_sequence: int = 1,
-             trajectories: str = "walk", extra_train_sequences: int = 0) -> dict:
+             trajectories: str = "walk", extra_train_sequences: int = 0, extra_train_rooms: int = 0) -> dict:
     """Render ``scenes`` rooms into ``out`` in the ``fmt`` layout; returns the description written to synth.json.
 
     ``frames`` is per scene: in 7scenes it is split over ``sequences`` sequences (seq-01 …); in rgbdv2 each scene is
@@ -315,7 +315,8 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
     renders just sequence 5 of each room, exactly as a 5-sequence run of the same seed and frame count does.
     ``trajectories``: "walk" (free walks through the whole room) or "focus" (all sequences of a room in one viewing
     region, looking at one part of it; :func:`~fsi2p.data.synth_trajectory.make_focus`).
-    ``extra_train_sequences`` is only recorded in synth.json (see :func:`generate_benchmark`).
+    ``extra_train_sequences`` and ``extra_train_rooms`` are only recorded in synth.json (see
+    :func:`generate_benchmark`).
     Output appears atomically: everything is written to a hidden folder beside ``out`` and renamed at the end.
     """
     _check_generate_arguments(fmt, scenes, frames, seed, height, width, sequences, workers, first_sequence, splits,
@@ -372,6 +373,8 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
             desc["preset_version"] = preset_spec(preset)["preset_version"]
         if extra_train_sequences:  # the plain preset's synth.json stays byte-identical
             desc["extra_train_sequences"] = int(extra_train_sequences)
+        if extra_train_rooms:
+            desc["extra_train_rooms"] = int(extra_train_rooms)
 
         state = {"scenes": scene_objs, "K": K, "height": height, "width": width, "noise": noise, "seed": int(seed)}
         _render_all(jobs, state, workers, progress)
@@ -412,34 +415,43 @@ def _render_all(jobs: list[_Job], state: dict[str, Any], workers: int, progress:
 
 
 def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: int = 1,
-                       preset: str = "benchmark", extra_train_sequences: int = 0) -> dict:
+                       preset: str = "benchmark", extra_train_sequences: int = 0, extra_train_rooms: int = 0) -> dict:
     """A fixed, versioned benchmark of :data:`PRESETS`: ``benchmark`` (:data:`BENCHMARK`, disjoint train/val/test
     rooms, RGB-D V2-like) or ``seen-rooms`` (:data:`SEEN_ROOMS`, held-out sequences of the training rooms).
 
     ``extra_train_sequences`` (seen-rooms only): render that many more training sequences per room, numbered after
     the preset's own (6, 7, …) and listed in TrainSplit.txt. Sequences are seeded by number, so the preset's
     sequences (its validation and test ones included) stay byte-identical: a larger training set, the same test.
+    ``extra_train_rooms`` (benchmark only): render that many more training rooms, numbered after the preset's
+    (synth_60, …). Rooms are seeded by index, so the preset's rooms (the validation and test rooms included) stay
+    byte-identical: more rooms to generalise from, the same unseen test rooms.
     """
     p = preset_spec(preset)
-    n_seq = p["sequences"]
-    if not isinstance(extra_train_sequences, (int, np.integer)) or extra_train_sequences < 0:
-        raise FsI2PError(f"--extra-train-sequences must be a non-negative integer, got {extra_train_sequences!r}")
+    n_seq, n_rooms = p["sequences"], p["scenes"]
+    for flag, value in (("--extra-train-sequences", extra_train_sequences), ("--extra-train-rooms", extra_train_rooms)):
+        if not isinstance(value, (int, np.integer)) or value < 0:
+            raise FsI2PError(f"{flag} must be a non-negative integer, got {value!r}")
     if "train_scenes" in p:
         if extra_train_sequences:
             raise FsI2PError(f"--extra-train-sequences needs --preset seen-rooms (the {preset} preset splits rooms, "
                              "not sequences)")
-        split_args: dict[str, Any] = {"splits": {"train": p["train_scenes"], "val": p["val_scenes"],
+        extra_rooms = list(range(n_rooms, n_rooms + extra_train_rooms))
+        n_rooms += extra_train_rooms
+        split_args: dict[str, Any] = {"splits": {"train": p["train_scenes"] + extra_rooms, "val": p["val_scenes"],
                                                  "test": p["test_scenes"]}}
     else:
+        if extra_train_rooms:
+            raise FsI2PError(f"--extra-train-rooms needs --preset benchmark (the {preset} preset's test sequences "
+                             "are of its training rooms)")
         extra = list(range(n_seq + 1, n_seq + 1 + extra_train_sequences))
         split_args = {"sequence_splits": {"train": p["train_sequences"] + extra, "val": p["val_sequences"],
                                           "test": p["test_sequences"]}}
         n_seq += extra_train_sequences
-    return generate(out, fmt=p["format"], scenes=p["scenes"], frames=p["frames_per_sequence"] * n_seq,
+    return generate(out, fmt=p["format"], scenes=n_rooms, frames=p["frames_per_sequence"] * n_seq,
                     seed=p["seed"], height=p["height"], width=p["width"], sequences=n_seq,
                     noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
                     trajectories=p.get("trajectories", "walk"), extra_train_sequences=extra_train_sequences,
-                    **split_args)
+                    extra_train_rooms=extra_train_rooms, **split_args)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -467,6 +479,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--extra-train-sequences", type=int, default=0,
                         help="with --preset seen-rooms: that many more training sequences per room (numbered 6, 7, "
                              "...); the preset's validation and test sequences stay byte-identical (default 0)")
+    parser.add_argument("--extra-train-rooms", type=int, default=0,
+                        help="with --preset benchmark: that many more training rooms (synth_60, ...); the preset's "
+                             "rooms, its validation and test rooms included, stay byte-identical (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -477,10 +492,13 @@ def run(args: argparse.Namespace) -> int:
         if given:
             raise FsI2PError(f"--preset {args.preset} fixes {', '.join(given)}; leave them out")
         desc = generate_benchmark(args.out, workers=args.workers, preset=args.preset,
-                                  extra_train_sequences=args.extra_train_sequences)
+                                  extra_train_sequences=args.extra_train_sequences,
+                                  extra_train_rooms=args.extra_train_rooms)
     else:
         if args.extra_train_sequences:
             raise FsI2PError("--extra-train-sequences needs --preset seen-rooms")
+        if args.extra_train_rooms:
+            raise FsI2PError("--extra-train-rooms needs --preset benchmark")
         def val(name: str, default: Any) -> Any:
             v = getattr(args, name)
             return default if v is None else v

@@ -81,4 +81,3 @@ def test_folder_without_metrics_is_refused(tmp_path):
     pr = load_benchmark("pnp_rescore")
     with pytest.raises(SystemExit, match="no metrics.json"):
         pr.rescore(tmp_path, [("opencv", 8.0)])
-

@@ -18,7 +18,9 @@ re-estimating after averaging.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -33,27 +35,30 @@ def _source_name(weights: Path) -> str:
     return "/".join(weights.resolve().parts[-3:])
 
 
-def average_states(states: list[dict[str, torch.Tensor]], names: list[str]) -> dict[str, torch.Tensor]:
-    """Uniform average of state dicts of one model (accumulated in float64, cast back to the first's dtypes).
+def average_states(named_states: Iterable[tuple[str, dict[str, torch.Tensor]]]) -> dict[str, torch.Tensor]:
+    """Uniform average of state dicts of one model, given as (name, state) pairs (accumulated in float64 one state
+    at a time, so only the sum and the current state are in memory; cast back to the first's dtypes).
 
-    Integer tensors (counters) must be equal in all of them. Raises :class:`FsI2PError` naming the first file that
+    Integer tensors (counters) must be equal in all of them. Raises :class:`FsI2PError` naming the first state that
     differs in its tensor names, a shape or an integer tensor.
     """
     import torch
 
-    first = states[0]
+    states = iter(named_states)
+    first_name, first = next(states)
     total = {k: v.double() if v.is_floating_point() else v for k, v in first.items()}
-    for state, name in zip(states[1:], names[1:]):
+    n = 1
+    for name, state in states:
         if set(state) != set(first):
-            raise FsI2PError(f"{name}: other tensors than {names[0]} (not the same model)")
+            raise FsI2PError(f"{name}: other tensors than {first_name} (not the same model)")
         for k, v in state.items():
             if v.shape != first[k].shape:
-                raise FsI2PError(f"{name}: {k} has shape {tuple(v.shape)}, {names[0]} {tuple(first[k].shape)}")
+                raise FsI2PError(f"{name}: {k} has shape {tuple(v.shape)}, {first_name} {tuple(first[k].shape)}")
             if v.is_floating_point():
                 total[k] = total[k] + v.double()
             elif not torch.equal(v, first[k]):
-                raise FsI2PError(f"{name}: integer tensor {k} differs from {names[0]}'s")
-    n = len(states)
+                raise FsI2PError(f"{name}: integer tensor {k} differs from {first_name}'s")
+        n += 1
     return {k: (v / n).to(first[k].dtype) if first[k].is_floating_point() else v for k, v in total.items()}
 
 
@@ -70,14 +75,18 @@ def export_weights(src: str | os.PathLike | list[str | os.PathLike], dst: str | 
         raise FsI2PError(f"export takes eval.* and model.matching.* overrides only, got {', '.join(bad)}")
     sources = list(src) if isinstance(src, (list, tuple)) else [src]
     files = [find_weights(s) for s in sources]
-    loaded = [ckpt.load_weights(f) for f in files]
-    state, cfg = loaded[0]
+    state, cfg = ckpt.load_weights(files[0])
     meta = {"exported_from": _source_name(files[0])}
     if len(files) > 1:
-        for (_, other), f in zip(loaded[1:], files[1:]):
-            if other.model != cfg.model:
-                raise FsI2PError(f"{f}: another model config than {files[0]}; only one model's checkpoints average")
-        state = average_states([s for s, _ in loaded], [str(f) for f in files])
+        def others() -> Iterator[tuple[str, dict[str, torch.Tensor]]]:
+            for f in files[1:]:  # loaded one at a time: the average holds one state beside its sum
+                other, other_cfg = ckpt.load_weights(f)
+                if other_cfg.model != cfg.model:
+                    raise FsI2PError(f"{f}: another model config than {files[0]}; only one model's checkpoints "
+                                     "average")
+                yield str(f), other
+
+        state = average_states(itertools.chain([(str(files[0]), state)], others()))
         meta["averaged"] = f"uniform mean of {len(files)}: " + ", ".join(_source_name(f) for f in files)
     cfg = apply_overrides(cfg, ["data.root=null", "train.init_checkpoint=null", *overrides])
     if half:

@@ -9,7 +9,9 @@ averaged weights: ``--runs live=runs/x:'eval-*-model-rp8' ema=runs/x:'eval-*-ema
 
 Each run folder holds the trainer's ``metrics.csv`` and evaluation folders (``fsi2p eval --out RUN/eval-STEP``) whose
 ``metrics.json`` names the checkpoint step. CPU hours are the training time up to that step, summed from the logged
-``sec_per_iter`` windows (so they count the machine as it was while the run trained, shared or not).
+``sec_per_iter`` windows (so they count the machine as it was while the run trained, shared or not). A window more
+than ``PAUSE_FACTOR`` times the run's median is a pause (a process stopped while its checkpoints were evaluated, a
+suspended machine) and counts at the median.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import argparse
 import csv
 import json
 import math
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,16 +28,22 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
+PAUSE_FACTOR = 3.0  # one training window runs within 1.5x of the median here; a stopped process is 5-60x
+
 
 def training_hours(metrics_csv: Path) -> list[tuple[int, float]]:
     """(step, hours of training up to that step) at every logged train row.
 
     The first row's window is taken as long as the second's, so a fork (whose log starts at its source's step)
-    counts its own hours only, and a run from step 0 counts its first window as before."""
+    counts its own hours only, and a run from step 0 counts its first window as before. A paused window (slower than
+    ``PAUSE_FACTOR`` x the median) counts at the median: wall time while stopped is not training time."""
     rows = [(int(r["step"]), float(r["sec_per_iter"] or 0.0)) for r in csv.DictReader(metrics_csv.open())
             if r["split"] == "train"]
+    timed = [sec for _, sec in rows if sec > 0]
+    median = statistics.median(timed) if timed else 0.0
     out, total = [], 0.0
     for k, (step, sec) in enumerate(rows):
+        sec = median if sec > PAUSE_FACTOR * median else sec
         if k == 0:
             window = min(step, rows[1][0] - step) if len(rows) > 1 else step
         else:

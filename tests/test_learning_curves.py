@@ -60,3 +60,12 @@ def test_a_fork_counts_its_own_hours_only(tmp_path):
     assert LC.training_hours(csv) == [(2520, 40 / 3600), (2540, 120 / 3600)]
     csv.write_text("split,step,epoch,lr,sec_per_iter,loss\ntrain,20,1,1e-4,2.0,1\ntrain,40,1,1e-4,2.0,1\n")
     assert LC.training_hours(csv) == [(20, 40 / 3600), (40, 80 / 3600)]
+
+
+def test_a_paused_window_counts_at_the_median(tmp_path):
+    # a run stopped (SIGSTOP) for 10 minutes while its checkpoint was evaluated logs one 30 s/iter window
+    csv = tmp_path / "metrics.csv"
+    csv.write_text("split,step,epoch,lr,sec_per_iter,loss\ntrain,20,1,1e-4,2.0,1\ntrain,40,1,1e-4,3.0,1\n"
+                   "train,60,1,1e-4,30.0,1\ntrain,80,1,1e-4,2.5,1\n")
+    hours = [h * 3600 for _, h in LC.training_hours(csv)]
+    assert hours == [40.0, 100.0, 155.0, 205.0]  # the paused window counts 20 x 2.75 s (the median), not 20 x 30 s

@@ -12,7 +12,8 @@ A pair with many roughly-right matches that still fails (RMSE ≥ the RR thresho
 clustered matches, i.e. the fine level, rather than at coarse matching; when the failed estimate is supported by
 more matches than the ground-truth pose, the errors are systematic and no RANSAC search would find the GT pose.
 Also per evaluation: the matches' reprojection residuals (median, share under 3 / 5 / 8 px, mean and median
-offset (u, v) over all matches: a convention error shows as an offset), whether the match score ranks good matches
+offset (u, v) over all matches: a convention error shows as an offset), per scene the median affine distortion of
+the near matches (a squeeze or shear common to a room's pairs, which RANSAC absorbs into a wrong pose), whether the match score ranks good matches
 first (the 5-cm inlier ratio of the top 10 / 25 / 50 % by score), and with ``--raw`` (the synthetic raw folder an
 evaluation's data was prepared from) the inlier ratio per texture family of the surface under the matched pixel
 (re-rendered without noise from the scene seeds). With ``--oracle``, what an outlier-free matcher would register:
@@ -42,6 +43,10 @@ from fsi2p.geometry.metrics import inlier_mask
 
 RESIDUAL_PX = (3.0, 5.0, 8.0)
 TOP_FRACTIONS = (0.1, 0.25, 0.5)
+# The per-pair affine fit uses the matches within this many pixels (at the evaluation's width) of their true pixel,
+# in pairs with at least AFFINE_MIN of them: near misses, whose common distortion RANSAC can absorb into a wrong pose.
+AFFINE_PX = 8.0
+AFFINE_MIN = 20
 
 
 def in_front(cam: np.ndarray) -> np.ndarray:
@@ -105,6 +110,44 @@ def residual_summary(files: list[Path]) -> dict[str, Any]:
             "mean_offset_uv": [float(x) for x in front.mean(0)],
             "median_offset_uv": [float(x) for x in np.median(front, 0)],
             "ir_of_top_by_score": {f"{k:g}": float(np.mean(v)) for k, v in top.items()}}
+
+
+def affine_fit(d: Any) -> dict[str, Any] | None:
+    """Least-squares 2D affine map from the GT projections to the matched pixels of one pair's near matches.
+
+    ``pixel - c = (gt - c) J^T + shift`` with c the principal point, over the matches within :data:`AFFINE_PX`;
+    J = d(u, v) / d(u_gt, v_gt) is the identity for unbiased matches, and ``J[1][1] = 0.9`` means the matches are
+    squeezed 10 % towards the principal row. None with fewer than :data:`AFFINE_MIN` near matches.
+    """
+    r = residuals(d)
+    near = np.linalg.norm(np.nan_to_num(r, nan=np.inf), axis=1) < AFFINE_PX
+    if near.sum() < AFFINE_MIN:
+        return None
+    c = np.asarray(d["K"], dtype=np.float64)[:2, 2]
+    pix = np.asarray(d["corr_pixels"], dtype=np.float64)[near]
+    gt = pix - r[near]
+    X = np.c_[gt - c, np.ones(len(gt))]  # (n, 3)
+    A = np.linalg.lstsq(X, pix - c, rcond=None)[0]  # (3, 2): rows d/du_gt, d/dv_gt, shift
+    fitted = X @ A + c
+    return {"J": A[:2].T.tolist(), "shift": A[2].tolist(), "near": int(near.sum()),
+            "median_px": float(np.median(np.linalg.norm(r[near], axis=1))),
+            "median_px_after": float(np.median(np.linalg.norm(pix - fitted, axis=1)))}
+
+
+def distortion_summary(files: list[Path]) -> dict[str, Any]:
+    """Per scene: the median of the pairs' :func:`affine_fit` (Jacobian entries, shift, residual before / after)."""
+    fits: dict[str, list[dict[str, Any]]] = {}
+    for f in files:
+        fit = affine_fit(np.load(f))
+        if fit is not None:
+            fits.setdefault(f.parent.name, []).append(fit)
+    out = {}
+    for scene, v in sorted(fits.items()):
+        out[scene] = {"pairs": len(v), "J": np.median([x["J"] for x in v], axis=0).tolist(),
+                      "shift": np.median([x["shift"] for x in v], axis=0).tolist(),
+                      "median_px": float(np.median([x["median_px"] for x in v])),
+                      "median_px_after": float(np.median([x["median_px_after"] for x in v]))}
+    return out
 
 
 class ReferenceFrames:
@@ -210,7 +253,7 @@ def analyse(eval_dir: Path, px: float, min_right: int, raw: Path | None = None, 
         raise SystemExit(f"error: {eval_dir}: no pairs/<scene>/*.npz (run fsi2p eval --out {eval_dir} first)")
     rows = [pair_row(f, px) for f in files]
     out = {"eval": str(eval_dir), "summary": summarise(rows, min_right), "residuals": residual_summary(files),
-           "pairs": rows}
+           "distortion": distortion_summary(files), "pairs": rows}
     settings = json.loads((eval_dir / "metrics.json").read_text())["settings"] if raw or oracle else {}
     if oracle:
         out["oracle"] = oracle_summary(files, settings)
@@ -249,6 +292,18 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
         lines.append(f"| {r['eval']} | {q['matches']} | {q['behind_camera']} | {q['median_px']:.2f} | "
                      + " | ".join(f"{q['share_under_px'][f'{t:g}']:.3f}" for t in RESIDUAL_PX) + f" | {offsets} | "
                      + " | ".join(f"{q['ir_of_top_by_score'][f'{f:g}']:.3f}" for f in (*TOP_FRACTIONS, 1.0)) + " |")
+    lines += ["", f"Per scene, the median over pairs (with >= {AFFINE_MIN} matches within {AFFINE_PX:g} px) of the "
+              "least-squares affine map from the GT projections to the matched pixels, about the principal point "
+              "(J = d(u, v) / d(u_gt, v_gt); the identity for unbiased matches, dv/dv_gt < 1: squeezed towards the "
+              "principal row):", "",
+              "| eval | scene | pairs | du/du_gt | du/dv_gt | dv/du_gt | dv/dv_gt | shift (u, v) px | "
+              "median residual px | after the affine |", "|---" * 10 + "|"]
+    for r in results:
+        for scene, q in r.get("distortion", {}).items():
+            (a, b), (c, e) = q["J"]
+            lines.append(f"| {r['eval']} | {scene} | {q['pairs']} | {a:.3f} | {b:+.3f} | {c:+.3f} | {e:.3f} | "
+                         "({:+.2f}, {:+.2f}) | ".format(*q["shift"])
+                         + f"{q['median_px']:.2f} | {q['median_px_after']:.2f} |")
     orc = [r for r in results if "oracle" in r]
     if orc:
         lines += ["", "RR (mean over pairs and the evaluation's RANSAC seeds, its own PnP settings) on all matches and "

@@ -166,3 +166,27 @@ def test_oracle_registers_on_true_inliers_what_all_matches_do_not(tmp_path):
     out = tmp_path / "res" / "mq"
     assert mq.main(["--evals", str(ev), "--out", str(out), "--oracle"]) == 0
     assert "| 0.0 | 100.0 |" in out.with_suffix(".md").read_text()
+
+
+def test_affine_distortion_recovers_a_vertical_squeeze(tmp_path):
+    """Matches squeezed 10 % towards the principal row and shifted 1 px in u give J = diag(1, 0.9), shift (1, 0);
+    a scene of unbiased matches gives the identity; a pair with too few near matches is left out."""
+    mq = load_benchmark("match_quality")
+    ev = tmp_path / "eval"
+    K = np.array([[200.0, 0, 128], [0, 200.0, 96], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    for scene, squeeze, n in (("sq", 0.9, 60), ("id", 1.0, 60), ("few", 0.9, 10)):
+        gt = np.c_[rng.uniform(20, 236, n), rng.uniform(56, 136, n)]  # |v - 96| <= 40: every squeeze < 8 px
+        pts = np.c_[(gt - K[:2, 2]) / 200.0 * 2.0, np.full(n, 2.0)]  # 2 m in front of an identity camera
+        pix = gt.copy()
+        pix[:, 1] = K[1, 2] + squeeze * (gt[:, 1] - K[1, 2])
+        pix[:, 0] += 1.0 if squeeze != 1.0 else 0.0
+        path = ev / "pairs" / scene / "a.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, corr_points=pts, corr_pixels=pix, K=K, T_gt=np.eye(4))
+    dist = mq.distortion_summary(sorted((ev / "pairs").glob("*/*.npz")))
+    assert set(dist) == {"sq", "id"}
+    np.testing.assert_allclose(dist["sq"]["J"], [[1.0, 0.0], [0.0, 0.9]], atol=1e-9)
+    np.testing.assert_allclose(dist["sq"]["shift"], [1.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(dist["id"]["J"], np.eye(2), atol=1e-9)
+    assert dist["sq"]["median_px"] > 1.0 and dist["sq"]["median_px_after"] < 1e-9

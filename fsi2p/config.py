@@ -50,6 +50,7 @@ class DataConfig:
     augment: bool = True  # train split: small rigid transform about the centroid (<= 10.4 deg, ~5.8 cm) + 2.5 mm jitter
     zoom_augment: float = 0.0  # train split, with augment: random zoom-in by a crop of side fraction U[1 - z, 1] (0 = off)
     color_augment: float = 0.0  # train split, with augment: strength in [0, 1] of a random hue/saturation/exposure change
+    aspect_augment: float = 0.0  # train split, with augment: crop height or width a further 1 - |r|, r ~ U[-a, a] (fy/fx varies)
     depth_scale: float = 1000.0  # raw depth units per metre
     depth_limit: float = 6.0  # metres; farther depth is treated as invalid
     voxel_size: float = 0.025  # metres, stage-1 grid size (stage 0 is the raw cloud)
@@ -706,6 +707,8 @@ def validate_config(cfg: Config) -> None:
         raise FsI2PError(f"data.num_workers must be >= 0, got {d.num_workers}")
     if not 0.0 <= d.zoom_augment < 1.0:
         raise FsI2PError(f"data.zoom_augment must be in [0, 1), got {d.zoom_augment}")
+    if not 0.0 <= d.aspect_augment < 1.0:
+        raise FsI2PError(f"data.aspect_augment must be in [0, 1), got {d.aspect_augment}")
     if not 0.0 <= d.color_augment <= 1.0:
         raise FsI2PError(f"data.color_augment must be in [0, 1], got {d.color_augment}")
     if not 0 <= d.worker_nice <= 19:

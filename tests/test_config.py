@@ -95,6 +95,7 @@ def test_unknown_override_key_names_it_and_close_matches(override, words):
     ("model.loss.fine.cluster_size=257", ["model.loss.fine.cluster_size", "(256)"]),
     ("train.lr", ["key.sub=value"]),
     ("data.color_augment=1.5", ["data.color_augment", "[0, 1]"]),
+    ("data.aspect_augment=1.0", ["data.aspect_augment", "[0, 1)"]),
 ])
 def test_bad_override_values_raise_naming_the_key(override, words):
     with pytest.raises(FsI2PError) as exc:

@@ -206,6 +206,35 @@ def test_zoom_crop_keeps_projection_and_enlarges_surfaces(tmp_path: Path) -> Non
         PairDataset(tmp_path, "train", zoom=1.0)
 
 
+def test_aspect_crop_stretches_vertically_and_keeps_the_ground_truth(tmp_path: Path) -> None:
+    """aspect > 0: one side of the crop is shortened, so after the resize fy / fx != 1 (both signs occur); the
+    stream of a zoom-only crop is untouched with aspect 0, and the GT correspondences follow the stretched view."""
+    image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    depth, cloud, T = plane_scene()
+    _, dep0, K0 = random_zoom_crop(image, depth, K, 0.4, np.random.default_rng(5))
+    _, dep1, K1 = random_zoom_crop(image, depth, K, 0.4, np.random.default_rng(5), aspect=0.0)
+    assert dep0.shape == dep1.shape and np.array_equal(K0, K1)
+    shapes = [random_zoom_crop(image, depth, K, 0.0, np.random.default_rng(s), aspect=0.5)[1].shape
+              for s in range(20)]
+    assert all(h == H or w == W for h, w in shapes)  # one side shortened, the other whole
+    assert any(h < H for h, _ in shapes) and any(w < W for _, w in shapes)
+    assert all(h >= 0.5 * H - 1 and w >= 0.5 * W - 1 for h, w in shapes)
+    build_layout(tmp_path)
+    plain = PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W))[0]
+    ratios = []
+    for seed in (3, 4, 5, 6):
+        pair = PairDataset(tmp_path, "train", augment=True, seed=seed, image_size=(H, W), aspect=0.5)[0]
+        assert pair.image.shape == plain.image.shape
+        ratios.append(pair.K[1, 1] / pair.K[0, 0])
+        pts = apply(pair.transform, pair.cloud.astype(np.float64))[pair.corr_indices]
+        assert len(pts) > 0 and np.abs(project(pts, pair.K) - pair.corr_pixels).max() < 1.5
+    np.testing.assert_array_equal(
+        PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W), aspect=0.5)[0].cloud, plain.cloud)
+    assert all(0.5 - 1e-3 <= q <= 2.0 + 1e-3 for q in ratios) and max(abs(q - 1.0) for q in ratios) > 1e-3
+    with pytest.raises(FsI2PError, match="aspect"):
+        PairDataset(tmp_path, "train", aspect=1.0)
+
+
 def test_color_jitter_changes_colour_not_geometry(tmp_path: Path) -> None:
     import cv2
     red = np.zeros((H, W, 3), dtype=np.uint8)

@@ -13,10 +13,10 @@ clustered matches, i.e. the fine level, rather than at coarse matching; when the
 more matches than the ground-truth pose, the errors are systematic and no RANSAC search would find the GT pose.
 Also per evaluation: the matches' reprojection residuals (median, share under 3 / 5 / 8 px, mean and median
 offset (u, v) over all matches: a convention error shows as an offset), per scene the median affine distortion of
-the near matches (a squeeze or shear common to a room's pairs, which RANSAC absorbs into a wrong pose), whether the match score ranks good matches
-first (the 5-cm inlier ratio of the top 10 / 25 / 50 % by score), and with ``--raw`` (the synthetic raw folder an
-evaluation's data was prepared from) the inlier ratio per texture family of the surface under the matched pixel
-(re-rendered without noise from the scene seeds). With ``--oracle``, what an outlier-free matcher would register:
+the near matches (a squeeze or shear common to a room's pairs, which RANSAC absorbs into a wrong pose), whether the
+match score ranks good matches first (the 5-cm inlier ratio of the top 10 / 25 / 50 % by score), and with ``--raw``
+(the synthetic raw folder an evaluation's data was prepared from) the inlier ratio per texture family of the surface
+under the matched pixel (re-rendered without noise from the scene seeds). With ``--oracle``, what an outlier-free matcher would register:
 PnP-RANSAC with the evaluation's own settings and seeds, once on all matches (reproduces the report) and once on the
 matches that pass the protocol's 5-cm IR test only, scored by the RMSE cloud's moments that ``fsi2p eval`` keeps per
 pair (``cloud_mean``, ``cloud_second_moment``). If the oracle RR is low too, the matches are imprecise, not wrong:

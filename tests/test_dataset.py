@@ -206,7 +206,7 @@ def test_zoom_crop_keeps_projection_and_enlarges_surfaces(tmp_path: Path) -> Non
         PairDataset(tmp_path, "train", zoom=1.0)
 
 
-def test_aspect_crop_stretches_vertically_and_keeps_the_ground_truth(tmp_path: Path) -> None:
+def test_aspect_crop_stretches_one_axis_and_keeps_the_ground_truth(tmp_path: Path) -> None:
     """aspect > 0: one side of the crop is shortened, so after the resize fy / fx != 1 (both signs occur); the
     stream of a zoom-only crop is untouched with aspect 0, and the GT correspondences follow the stretched view."""
     image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)

@@ -89,8 +89,9 @@ class PairDataset:
     :func:`color_jitter`); the geometry and every other draw are those of a run without it.
     aspect: with ``augment``, a random change of the aspect (0 = off): with r ~ U[-aspect, aspect], the crop's height
     (r < 0) or width (r > 0) is a further fraction 1 - |r|, so the resize stretches the view vertically or
-    horizontally by up to 1 / (1 - aspect) and its fy / fx changes with it (K follows exactly). Why: a model that has learned an image-row prior (where a
-    surface should appear) cannot use it; see docs/results.md, "what squeezes synth_07".
+    horizontally by up to 1 / (1 - aspect) and its fy / fx changes with it (K follows exactly). Why: a model that
+    has learned an image-row prior (where a surface should appear) cannot use it (docs/results.md, "r147 alone to
+    4000 steps": piloted once, no gain).
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, image_size: tuple[int, int] | None = None,

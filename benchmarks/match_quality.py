@@ -16,7 +16,9 @@ offset (u, v) over all matches: a convention error shows as an offset), per scen
 the near matches (a squeeze or shear common to a room's pairs, which RANSAC absorbs into a wrong pose), whether the
 match score ranks good matches first (the 5-cm inlier ratio of the top 10 / 25 / 50 % by score), and with ``--raw``
 (the synthetic raw folder an evaluation's data was prepared from) the inlier ratio per texture family of the surface
-under the matched pixel (re-rendered without noise from the scene seeds). With ``--oracle``, what an outlier-free matcher would register:
+under the matched pixel (re-rendered without noise from the scene seeds) and whether near misses are pulled towards
+geometric structure (edges between surfaces), against the same errors in random directions. With ``--oracle``, what
+an outlier-free matcher would register:
 PnP-RANSAC with the evaluation's own settings and seeds, once on all matches (reproduces the report) and once on the
 matches that pass the protocol's 5-cm IR test only, scored by the RMSE cloud's moments that ``fsi2p eval`` keeps per
 pair (``cloud_mean``, ``cloud_second_moment``). If the oracle RR is low too, the matches are imprecise, not wrong:
@@ -47,6 +49,10 @@ TOP_FRACTIONS = (0.1, 0.25, 0.5)
 # in pairs with at least AFFINE_MIN of them: near misses, whose common distortion RANSAC can absorb into a wrong pose.
 AFFINE_PX = 8.0
 AFFINE_MIN = 20
+# With --raw, per scene: matches wrong by px to this many pixels ("near misses") are tested for a pull towards
+# geometric structure, and the right share is given per bin of the GT pixel's distance to structure (pixels).
+STRUCTURE_WRONG_PX = 30.0
+STRUCTURE_BINS_PX = (0.0, 2.0, 5.0, 10.0, 20.0)
 
 
 def in_front(cam: np.ndarray) -> np.ndarray:
@@ -167,6 +173,7 @@ class ReferenceFrames:
         self.K = np.asarray(self.desc["K"], float)
         self.size = int(self.desc["height"]), int(self.desc["width"])
         self.scenes: dict[str, Any] = {}
+        self.surfaces: dict[tuple[str, str], np.ndarray] = {}
 
     def scene(self, name: str) -> Any:
         from fsi2p.data.synth import room_scene
@@ -184,18 +191,24 @@ class ReferenceFrames:
         pose = np.loadtxt(poses[int(frag) * self.F + self.ref])
         return render_frame(self.scene(name), pose, self.K, *self.size, noise=False)
 
+    def surface(self, name: str, image_id: str) -> np.ndarray:
+        """(H, W) int surface ids (render size) of :meth:`render`, kept so each frame renders once per run."""
+        key = (name, image_id)
+        if key not in self.surfaces:
+            self.surfaces[key] = self.render(name, image_id).surface
+        return self.surfaces[key]
 
-def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: int) -> dict[str, Any]:
+
+def family_summary(files: list[Path], frames: ReferenceFrames, model_width: int) -> dict[str, Any]:
     """Share of matches, share of image area and 5-cm inlier ratio per texture family of the matched surface
     (model_width: the image width the model ran at; matched pixels are mapped to the render size)."""
-    frames = ReferenceFrames(raw, prepared)
     h, w = frames.size
     scale = w / model_width
     stats: dict[str, list[float]] = {}
     for f in files:
         d = np.load(f)
         name = str(d["scene"])
-        fam = frames.scene(name).surface_family(frames.render(name, str(d["image_id"])).surface)
+        fam = frames.scene(name).surface_family(frames.surface(name, str(d["image_id"])))
         uv = np.clip(np.rint((d["corr_pixels"] + 0.5) * scale - 0.5).astype(int), 0, [w - 1, h - 1])
         matched, ok = fam[uv[:, 1], uv[:, 0]], protocol_inliers(d)
         for k in set(fam.reshape(-1)):
@@ -206,6 +219,82 @@ def family_summary(files: list[Path], raw: Path, prepared: Path, model_width: in
     n_match, n_px = sum(s[0] for s in stats.values()), sum(s[2] for s in stats.values())
     return {k: {"share_of_matches": s[0] / max(n_match, 1), "share_of_image": s[2] / max(n_px, 1),
                 "ir": s[1] / s[0] if s[0] else float("nan")} for k, s in sorted(stats.items())}
+
+
+def structure_distance(surface: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(height, width) float32 distance in pixels from each pixel to the nearest edge between two surfaces (objects
+    or room faces: geometric structure, where a cloud has shape) of a (H, W) surface-id map, sampled at the model's
+    image size (pixel centres, nearest)."""
+    import cv2
+
+    rows = np.minimum(((np.arange(height) + 0.5) * surface.shape[0] / height).astype(int), surface.shape[0] - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * surface.shape[1] / width).astype(int), surface.shape[1] - 1)
+    s = surface[rows][:, cols]
+    edge = np.zeros(s.shape, bool)
+    edge[:, 1:] |= s[:, 1:] != s[:, :-1]
+    edge[1:, :] |= s[1:, :] != s[:-1, :]
+    if not edge.any():
+        return np.full(s.shape, np.inf, np.float32)
+    return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def structure_pull(dist: np.ndarray, pixels: np.ndarray, r: np.ndarray, rng: np.random.Generator
+                   ) -> dict[str, np.ndarray]:
+    """Distances to structure (``dist`` (H, W), :func:`structure_distance`) of each match's GT pixel, its matched
+    pixel and its GT pixel moved by its own residual turned at random (the null: an error of that size in no
+    particular direction). ``pixels`` (M, 2) matched, ``r`` (M, 2) residuals (:func:`residuals`). Matches whose GT
+    pixel is off the image or behind the camera are left out; returns the kept residual norms too."""
+    h, w = dist.shape
+    gt = pixels - np.nan_to_num(r)
+    keep = np.isfinite(r[:, 0]) & (gt[:, 0] >= 0) & (gt[:, 0] < w) & (gt[:, 1] >= 0) & (gt[:, 1] < h)
+    n = np.linalg.norm(np.nan_to_num(r), axis=1)
+    angle = rng.uniform(0.0, 2.0 * np.pi, len(r))
+    turned = gt + np.c_[np.cos(angle), np.sin(angle)] * n[:, None]
+
+    def at(p: np.ndarray) -> np.ndarray:
+        q = np.clip(np.rint(p).astype(int), 0, [w - 1, h - 1])
+        return dist[q[:, 1], q[:, 0]]
+
+    return {"residual": n[keep], "d_gt": at(gt)[keep], "d_match": at(pixels)[keep], "d_null": at(turned)[keep]}
+
+
+def structure_summary(files: list[Path], frames: ReferenceFrames, image_size: tuple[int, int], px: float,
+                      seed: int = 0) -> dict[str, Any]:
+    """Per scene: are wrong matches pulled towards geometric structure?  Of the matches wrong by px to
+    :data:`STRUCTURE_WRONG_PX` (near misses), the share whose matched pixel is nearer structure than their GT pixel,
+    beside the same residuals turned at random; and the share right (< px) by the GT pixel's distance to structure
+    (:data:`STRUCTURE_BINS_PX`). Distances in pixels at the model's ``image_size`` (H, W)."""
+    rng = np.random.default_rng(seed)
+    acc: dict[str, list[dict[str, np.ndarray]]] = {}
+    for f in files:
+        d = np.load(f)
+        if not len(d["corr_points"]):
+            continue
+        name = str(d["scene"])
+        dist = structure_distance(frames.surface(name, str(d["image_id"])), *image_size)
+        acc.setdefault(name, []).append(structure_pull(dist, d["corr_pixels"], residuals(d), rng))
+    def share(x: np.ndarray) -> float:
+        return float(x.mean()) if x.size else float("nan")
+
+    def median(x: np.ndarray) -> float:
+        return float(np.median(x)) if x.size else float("nan")
+
+    out = {}
+    for name, parts in sorted(acc.items()):
+        v = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        near = (v["residual"] >= px) & (v["residual"] < STRUCTURE_WRONG_PX)
+        bins = []
+        for lo, hi in zip(STRUCTURE_BINS_PX, (*STRUCTURE_BINS_PX[1:], np.inf)):
+            m = (v["d_gt"] >= lo) & (v["d_gt"] < hi)
+            bins.append({"from_px": lo, "to_px": hi, "share": float(m.mean()),
+                         "right": share(v["residual"][m] < px)})
+        out[name] = {"matches": int(len(near)), "near_misses": int(near.sum()),
+                     "nearer_structure": share(v["d_match"][near] < v["d_gt"][near]),
+                     "nearer_structure_null": share(v["d_null"][near] < v["d_gt"][near]),
+                     "median_distance_gt_px": median(v["d_gt"][near]),
+                     "median_distance_match_px": median(v["d_match"][near]),
+                     "bins": bins}
+    return out
 
 
 def oracle_summary(files: list[Path], settings: dict[str, Any]) -> dict[str, Any]:
@@ -258,8 +347,10 @@ def analyse(eval_dir: Path, px: float, min_right: int, raw: Path | None = None, 
     if oracle:
         out["oracle"] = oracle_summary(files, settings)
     if raw is not None:
-        out["families"] = family_summary(files, raw, Path(settings["data"]["root"]),
-                                         int(settings["data"]["image_size"][1]))
+        frames = ReferenceFrames(raw, Path(settings["data"]["root"]))
+        size = tuple(int(x) for x in settings["data"]["image_size"])
+        out["families"] = family_summary(files, frames, size[1])
+        out["structure"] = structure_summary(files, frames, size, px)  # type: ignore[arg-type]
     return out
 
 
@@ -321,6 +412,24 @@ def markdown(results: list[dict[str, Any]], px: float, min_right: int, command: 
             for k, v in r["families"].items():
                 lines.append(f"| {r['eval']} | {k} | {v['share_of_matches']:.3f} | {v['share_of_image']:.3f} | "
                              f"{v['ir']:.3f} |")
+    st = [r for r in results if "structure" in r]
+    if st:
+        edges = STRUCTURE_BINS_PX
+        heads = [f"{a:g}-{b:g}" for a, b in zip(edges, edges[1:])] + [f">= {edges[-1]:g}"]
+        lines += ["", f"Pull towards geometric structure (`--raw`): distance in pixels from a match's GT pixel to the "
+                  f"nearest edge between surfaces (objects, room faces) of the re-rendered view. Of the near misses "
+                  f"(wrong by {px:g} to {STRUCTURE_WRONG_PX:g} px), the share whose matched pixel is nearer structure "
+                  "than their GT pixel, beside the same residuals turned at random; then per distance bin of the GT "
+                  f"pixel: the share of matches there and the share of them right (< {px:g} px):", "",
+                  "| eval | scene | near misses | nearer structure | same errors turned at random | median distance "
+                  "GT / matched px | " + " | ".join(f"{h} px: share, right" for h in heads) + " |",
+                  "|---" * (6 + len(heads)) + "|"]
+        for r in st:
+            for scene, q in r["structure"].items():
+                lines.append(f"| {r['eval']} | {scene} | {q['near_misses']} | {q['nearer_structure']:.3f} | "
+                             f"{q['nearer_structure_null']:.3f} | {q['median_distance_gt_px']:.1f} / "
+                             f"{q['median_distance_match_px']:.1f} | "
+                             + " | ".join(f"{b['share']:.3f}, {b['right']:.3f}" for b in q["bins"]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -332,7 +441,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "match-quality")
     ap.add_argument("--per-pair", action="store_true", help="also write every pair's counts into the JSON")
     ap.add_argument("--raw", type=Path, default=None,
-                    help="synthetic raw folder the evaluated data was prepared from: adds the per-texture-family table")
+                    help="synthetic raw folder the evaluated data was prepared from: adds the per-texture-family and "
+                         "the structure-pull tables")
     ap.add_argument("--oracle", action="store_true",
                     help="also PnP on the 5-cm inliers only (needs evaluations written with the cloud moments)")
     args = ap.parse_args(argv)

@@ -115,6 +115,9 @@ class MatchingConfig:
     num_correspondences: int = 96
     fine_topk: int = 1
     fine_threshold: float = 0.75  # rescaled similarity 0.5 (cos + 1)
+    # fine matching searches each matched image patch grown by this fraction of its side on every side (0 = the
+    # reference: the patch itself), so a point whose true pixel lies just over the patch border can still reach it
+    fine_window: float = 0.0
 
 
 @dataclass
@@ -166,6 +169,13 @@ class LossConfig:
 # Settings that change inference only (no weight depends on them): a trained model's file may carry new values
 # (``fsi2p export``), and an evaluation may override them. The reference sets its matching numbers per dataset.
 INFERENCE_PREFIXES = ("eval.", "model.matching.")
+# The image patches' pixel stride only picks which pixels fine matching (and the training ground truth) may use.
+INFERENCE_KEYS = ("model.patches.stride",)
+
+
+def is_inference_key(key: str) -> bool:
+    """True for a dotted key that changes inference only (:data:`INFERENCE_PREFIXES`, :data:`INFERENCE_KEYS`)."""
+    return key in INFERENCE_KEYS or (key.startswith(INFERENCE_PREFIXES) and key not in INFERENCE_PREFIXES)
 
 # Flat loss keys of configs written before the loss sections were nested: read as their new names.
 LEGACY_KEYS = {f"model.loss.{level}_{f.name}": f"model.loss.{level}.{f.name}"
@@ -731,6 +741,9 @@ def validate_config(cfg: Config) -> None:
     bad_blocks = [b for b in m.transformer.blocks if b not in ("self", "cross")]
     if bad_blocks:
         raise FsI2PError(f"model.transformer.blocks: expected 'self' or 'cross', got {bad_blocks}")
+    if m.matching.fine_window < 0:
+        raise FsI2PError(f"model.matching.fine_window must be >= 0, got {m.matching.fine_window}")
+    positive("model.patches.stride", m.patches.stride)
     if len(m.interaction.window_sizes) != m.patches.num_levels:
         raise FsI2PError(f"model.interaction.window_sizes needs {m.patches.num_levels} values "
                          f"(model.patches.num_levels), got {list(m.interaction.window_sizes)}")

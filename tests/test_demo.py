@@ -182,7 +182,7 @@ def test_export_user_errors(toy_ckpt, tmp_path, out, message, capsys):
     assert rc == 2 and message in err and err.count("\n") == 1
     rc = cli.main(["export", "--checkpoint", str(toy_ckpt), "--out", str(tmp_path / "x.safetensors"), "data.root=x"])
     err = capsys.readouterr().err
-    assert rc == 2 and "eval.* and model.matching.* overrides only" in err and err.count("\n") == 1
+    assert rc == 2 and "model.matching.* and model.patches.stride overrides only" in err and err.count("\n") == 1
 
 
 def test_demo_seen_rooms_protocol_renders_the_test_sequence(toy_ckpt, tmp_path, capsys, monkeypatch):

@@ -337,7 +337,8 @@ def test_eval_is_deterministic_and_replaces_old_results(toy, tmp_path) -> None:
 
 MESSAGES = {"missing_checkpoint": "checkpoint not found", "corrupt": "not a safetensors file",
             "unknown_split": "no tset.pkl", "unknown_pnp": "--pnp 'magsac'", "missing_data": "dataset folder not found",
-            "model_override": "only eval.*, data.* and model.matching.*", "frozen_override": "fixed by the checkpoint",
+            "model_override": "only eval.*, data.*, model.matching.* and model.patches.stride",
+            "frozen_override": "fixed by the checkpoint",
             "no_limits": "no data.neighbor_limits", "bad_repeats": "--repeats must be >= 1",
             "out_is_file": "is not a folder"}
 
@@ -394,6 +395,12 @@ def test_matching_overrides_reach_the_model_and_nothing_else_does(toy, tmp_path)
     assert seen[0].transformer == load_config("base").model.transformer  # the rest is the checkpoint's
     settings = json.loads((tmp_path / "o" / "metrics.json").read_text())["settings"]
     assert settings["matching"]["fine_topk"] == 2 and settings["matching"]["num_correspondences"] == 96
+    argv[-2:] = ["model.patches.stride=1", "model.matching.fine_window=0.5"]  # inference-only too, and reported
+    assert main(argv, model_builder=capture) == 0
+    assert (seen[1].patches.stride, seen[1].matching.fine_window) == (1, 0.5)
+    assert seen[1].patches.coarse_size == seen[0].patches.coarse_size
+    settings = json.loads((tmp_path / "o" / "metrics.json").read_text())["settings"]
+    assert settings["matching"]["patch_stride"] == 1 and settings["matching"]["fine_window"] == 0.5
 
 
 def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, monkeypatch) -> None:

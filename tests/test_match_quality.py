@@ -190,3 +190,24 @@ def test_affine_distortion_recovers_a_vertical_squeeze(tmp_path):
     np.testing.assert_allclose(dist["sq"]["shift"], [1.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(dist["id"]["J"], np.eye(2), atol=1e-9)
     assert dist["sq"]["median_px"] > 1.0 and dist["sq"]["median_px_after"] < 1e-9
+
+
+def test_structure_pull_tells_a_pull_towards_an_edge_from_errors_in_any_direction():
+    """Two surfaces meet at column 128 of a 192x256 view (its first pixel is the edge). Matches 10 px to the right
+    of their GT pixels at columns 40..100 (the left surface) are all nearer the edge than their GT pixel; the same
+    errors turned at random are so about half of the time or less; distances are exact."""
+    mq = load_benchmark("match_quality")
+    surface = np.zeros((240, 320), np.int32)
+    surface[:, 160:] = 7  # the edge at render column 160 = model column 128
+    dist = mq.structure_distance(surface, 192, 256)
+    assert dist.shape == (192, 256) and dist[50, 128] == 0.0 and dist[50, 100] == 28.0
+    rng = np.random.default_rng(0)
+    gt = np.c_[rng.uniform(40, 100, 400), rng.uniform(10, 180, 400)]
+    r = np.tile([[10.0, 0.0]], (400, 1))  # matched pixel = GT + 10 px in u: towards the edge
+    v = mq.structure_pull(dist, gt + r, r, rng)
+    assert np.all(v["d_match"] < v["d_gt"]) and np.allclose(v["residual"], 10.0)
+    assert np.mean(v["d_null"] < v["d_gt"]) < 0.6
+    away = mq.structure_pull(dist, gt - r, -r, rng)
+    assert not np.any(away["d_match"] < away["d_gt"])
+    off = mq.structure_pull(dist, np.array([[5.0, 5.0]]), np.array([[30.0, 0.0]]), rng)  # GT at u = -25
+    assert len(off["residual"]) == 0

@@ -1,7 +1,8 @@
 """Evaluator: a checkpoint on a prepared split with the 2D3D-MATR protocol (reference section 5.2).
 
 ``fsi2p eval --checkpoint CKPT --data DIR [--split test] --out DIR [--pnp opencv|poselib] [--repeats N] [--seed S]
-[--max-pairs N] [--device auto|cpu|cuda] [eval.*=value | data.*=value | model.matching.*=value ...]``
+[--max-pairs N] [--device auto|cpu|cuda] [eval.*=value | data.*=value | model.matching.*=value |
+model.patches.stride=N ...]``
 
 - CKPT: a checkpoint folder, its ``model.safetensors``, or a run folder (-> ``checkpoints/last``). The config stored in
   the weights decides the model and the data pipeline; overrides may change only ``eval.*``, ``data.*`` and the
@@ -56,7 +57,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Subset
 
-from fsi2p.config import INFERENCE_PREFIXES, Config, apply_overrides
+from fsi2p.config import Config, apply_overrides, is_inference_key
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, solve_correspondences
 from fsi2p.engine.train import (DataSource, SeededDataset, _accept_overrides_anywhere, default_data_source,
@@ -70,7 +71,7 @@ from fsi2p.geometry.report import default_settings, write_report
 from fsi2p.models.analysis import DepthDistribution, depth_distribution, mmd
 from fsi2p.records import Correspondences, Registration
 
-OVERRIDABLE_PREFIXES = ("data.", *INFERENCE_PREFIXES)
+OVERRIDABLE = "eval.*, data.*, model.matching.* and model.patches.stride"
 # The point pyramid is part of the model (KPConv radii, neighbour counts it was trained with).
 FROZEN_KEYS = ("data.neighbor_limits", "data.num_stages", "data.voxel_size", "data.radius_factor")
 PAIRS_DIR = "pairs"
@@ -89,12 +90,12 @@ MMD_MAX_SAMPLES = 512  # per side and pair: 512 x 512 kernel matrices keep the M
 
 
 def check_overrides(overrides: list[str] | tuple[str, ...]) -> None:
-    """Only ``eval.*`` / ``data.*`` / ``model.matching.*`` keys, and none of :data:`FROZEN_KEYS`."""
+    """Only ``data.*`` and inference keys (:func:`fsi2p.config.is_inference_key`), and none of :data:`FROZEN_KEYS`."""
     for item in overrides:
         key = item.split("=", 1)[0].strip()
-        if not key.startswith(OVERRIDABLE_PREFIXES) or key in OVERRIDABLE_PREFIXES:
-            raise FsI2PError(f"override {item!r}: fsi2p eval may change only eval.*, data.* and model.matching.* "
-                             f"keys (the rest of the model comes from the checkpoint)")
+        if not ((key.startswith("data.") and key != "data.") or is_inference_key(key)):
+            raise FsI2PError(f"override {item!r}: fsi2p eval may change only {OVERRIDABLE} "
+                             f"(the rest of the model comes from the checkpoint)")
         if key in FROZEN_KEYS:
             raise FsI2PError(f"override {item!r}: {key} is fixed by the checkpoint (the model was trained with it)")
 
@@ -732,7 +733,8 @@ def report_settings(run: EvalRun) -> dict[str, Any]:
         checkpoint=run.checkpoint, weights=str(run.weights_file), config=run.cfg.name,
         checkpoint_step=run.meta.get("fsi2p.step"), checkpoint_epoch=run.meta.get("fsi2p.epoch"),
         split=run.split, repeats=e.repeats, seeds=run.seeds, num_correspondences=e.num_correspondences,
-        max_pairs=run.max_pairs, device=str(run.device), matching=asdict(run.cfg.model.matching),
+        max_pairs=run.max_pairs, device=str(run.device),
+        matching={**asdict(run.cfg.model.matching), "patch_stride": run.cfg.model.patches.stride},
         data={"root": run.data_root, "format": d.format, "image_size": d.image_size,
               "test_max_points": d.test_max_points, "overlap_threshold": d.overlap_threshold,
               "neighbor_limits": d.neighbor_limits, "grayscale": d.grayscale, "depth_limit": d.depth_limit,
@@ -795,8 +797,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-pairs", type=int, default=None, help="evaluate only the first N pairs")
     parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="eval.* / data.* / model.matching.* overrides, e.g. eval.num_correspondences=500 "
-                        "model.matching.fine_topk=2 data.num_workers=0")
+                        help="eval.* / data.* / model.matching.* / model.patches.stride overrides, e.g. "
+                        "eval.num_correspondences=500 model.matching.fine_topk=2 data.num_workers=0")
     _accept_overrides_anywhere(parser)
 
 

@@ -66,13 +66,14 @@ def export_weights(src: str | os.PathLike | list[str | os.PathLike], dst: str | 
                    overrides: list[str] | tuple[str, ...] = ()) -> Path:
     """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``; ``eval.*`` /
     ``model.matching.*`` overrides applied); several sources are averaged (:func:`average_states`). Returns ``dst``."""
-    from fsi2p.config import INFERENCE_PREFIXES, apply_overrides
+    from fsi2p.config import apply_overrides, is_inference_key
     from fsi2p.engine import checkpoint as ckpt
     from fsi2p.engine.checkpoint import find_weights
 
-    bad = [o for o in overrides if not o.startswith(INFERENCE_PREFIXES)]
+    bad = [o for o in overrides if not is_inference_key(o.split("=", 1)[0].strip())]
     if bad:
-        raise FsI2PError(f"export takes eval.* and model.matching.* overrides only, got {', '.join(bad)}")
+        raise FsI2PError(f"export takes eval.*, model.matching.* and model.patches.stride overrides only, got "
+                         f"{', '.join(bad)}")
     sources = list(src) if isinstance(src, (list, tuple)) else [src]
     files = [find_weights(s) for s in sources]
     state, cfg = ckpt.load_weights(files[0])

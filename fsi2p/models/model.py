@@ -199,8 +199,13 @@ class I2PModel(nn.Module):
         img_idx, pcd_idx, _ = coarse_matching_scores(out["similarity"], patches.node_masks, out["pcd_node_masks"],
                                                      m.num_correspondences, m.coarse_topk, m.coarse_threshold)
         pix_all, pt_all = [], []
+        height = out["img_feats_f"].shape[0] // width
         for level, idx in enumerate(patches.pixel_indices):
             lo, hi = patches.offsets[level], patches.offsets[level + 1]
+            if m.fine_window > 0:
+                gh, gw = self.level_sizes[level]
+                margin = round(m.fine_window * height / gh)
+                idx = patchify(height, width, gh, gw, self.cfg.patches.stride, device=idx.device, margin=margin)
             sel = (img_idx >= lo) & (img_idx < hi)
             if not bool(sel.any()):
                 continue

@@ -150,16 +150,26 @@ def point_to_node_partition_ref(
 # ---------------------------------------------------------------------------------------------------------------------
 
 
-def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2, device=None) -> Tensor:
+def _into_range(x: Tensor, n: int, stride: int) -> Tensor:
+    """Move indices outside [0, n) inside by whole strides (the nearest index of their lattice inside)."""
+    x = torch.where(x < 0, x + stride * torch.div(stride - 1 - x, stride, rounding_mode="floor"), x)
+    over = x - (n - 1)
+    return torch.where(over > 0, x - stride * torch.div(over + stride - 1, stride, rounding_mode="floor"), x)
+
+
+def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2, device=None,
+             margin: int = 0) -> Tensor:
     """Flat pixel indices of a grid of image patches (as in 2D3D-MATR).
 
     The image is cut into ``grid_h x grid_w`` patches of ``(height/grid_h) x (width/grid_w)`` pixels; each patch keeps
     every ``stride``-th pixel in both directions starting at its top-left pixel, in row-major order. Patches are in
     row-major order over the grid. 480x640 with stride 2 gives 100 / 400 / 1600 pixels per patch for grids
-    24x32 / 12x16 / 6x8.
+    24x32 / 12x16 / 6x8. ``margin`` > 0 grows every patch by that many pixels on each side (a fine-matching window,
+    not the reference's), on the same stride lattice; pixels beyond the image move inside by whole strides, so border
+    windows repeat pixels (a repeated pixel can match at most once: mutual top-k keeps one of equal rows).
 
     Returns:
-        (grid_h * grid_w, P) long flat indices ``v * width + u``, P = ceil(ph/stride) * ceil(pw/stride).
+        (grid_h * grid_w, P) long flat indices ``v * width + u``, P = ceil(ph/stride) * ceil(pw/stride) at margin 0.
     """
     if grid_h <= 0 or grid_w <= 0 or stride <= 0:
         raise FsI2PError(f"patch grid {grid_h}x{grid_w} and stride {stride} must be positive")
@@ -168,11 +178,14 @@ def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2,
             f"image size {height}x{width} (HxW) is not divisible by the patch grid {grid_h}x{grid_w}; "
             f"the height must be a multiple of {grid_h} and the width of {grid_w}"
         )
+    if margin < 0:
+        raise FsI2PError(f"patch margin {margin} must be >= 0")
     ph, pw = height // grid_h, width // grid_w
-    rows = torch.arange(0, ph, stride, device=device)  # offsets inside a patch
-    cols = torch.arange(0, pw, stride, device=device)
-    v = torch.arange(grid_h, device=device)[:, None] * ph + rows[None, :]  # (gh, r)
-    u = torch.arange(grid_w, device=device)[:, None] * pw + cols[None, :]  # (gw, c)
+    lo = -stride * (margin // stride)  # the window's pixels stay on the patches' stride lattice
+    rows = torch.arange(lo, ph + margin, stride, device=device)  # offsets inside a patch (window)
+    cols = torch.arange(lo, pw + margin, stride, device=device)
+    v = _into_range(torch.arange(grid_h, device=device)[:, None] * ph + rows[None, :], height, stride)  # (gh, r)
+    u = _into_range(torch.arange(grid_w, device=device)[:, None] * pw + cols[None, :], width, stride)  # (gw, c)
     flat = v[:, None, :, None] * width + u[None, :, None, :]  # (gh, gw, r, c)
     return flat.reshape(grid_h * grid_w, -1)
 

@@ -273,6 +273,7 @@ def structure_summary(files: list[Path], frames: ReferenceFrames, image_size: tu
         name = str(d["scene"])
         dist = structure_distance(frames.surface(name, str(d["image_id"])), *image_size)
         acc.setdefault(name, []).append(structure_pull(dist, d["corr_pixels"], residuals(d), rng))
+
     def share(x: np.ndarray) -> float:
         return float(x.mean()) if x.size else float("nan")
 
@@ -348,9 +349,9 @@ def analyse(eval_dir: Path, px: float, min_right: int, raw: Path | None = None, 
         out["oracle"] = oracle_summary(files, settings)
     if raw is not None:
         frames = ReferenceFrames(raw, Path(settings["data"]["root"]))
-        size = tuple(int(x) for x in settings["data"]["image_size"])
-        out["families"] = family_summary(files, frames, size[1])
-        out["structure"] = structure_summary(files, frames, size, px)  # type: ignore[arg-type]
+        height, width = (int(x) for x in settings["data"]["image_size"])
+        out["families"] = family_summary(files, frames, width)
+        out["structure"] = structure_summary(files, frames, (height, width), px)
     return out
 
 

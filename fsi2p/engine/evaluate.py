@@ -6,9 +6,9 @@ model.patches.stride=N ...]``
 
 - CKPT: a checkpoint folder, its ``model.safetensors``, or a run folder (-> ``checkpoints/last``). The config stored in
   the weights decides the model and the data pipeline; overrides may change only ``eval.*``, ``data.*`` and the
-  inference-only ``model.matching.*`` keys (coarse/fine top-k, thresholds, patch correspondences), and
-  never the point pyramid (``data.neighbor_limits``, ``num_stages``, ``voxel_size``, ``radius_factor``): the
-  neighbour limits are the checkpoint's own, never recalibrated.
+  inference-only ``model.matching.*`` keys (coarse/fine top-k, thresholds, patch correspondences, fine window)
+  and ``model.patches.stride``, and never the point pyramid (``data.neighbor_limits``, ``num_stages``,
+  ``voxel_size``, ``radius_factor``): the neighbour limits are the checkpoint's own, never recalibrated.
 - Data: the split as the config says, without augmentation, with ``data.test_max_points`` and the overlap filter,
   built by the trainer's :class:`fsi2p.engine.train.DataSource` (the same dataset/collate code as validation).
 - Per pair: one forward pass, then PnP ``--repeats`` times with seeds S .. S+N-1 (RANSAC is random; the reference's
@@ -103,7 +103,7 @@ def check_overrides(overrides: list[str] | tuple[str, ...]) -> None:
 def eval_config(cfg: Config, *, data_root: str | os.PathLike, split: str | None = None,
                 pnp_backend: str | None = None, repeats: int | None = None, seed: int | None = None,
                 overrides: list[str] | tuple[str, ...] = ()) -> tuple[Config, str]:
-    """The checkpoint's config with ``overrides`` (eval.* / data.* / model.matching.*), then the explicit arguments.
+    """The checkpoint's config with ``overrides`` (:func:`check_overrides`), then the explicit arguments.
 
     Returns (config, split). Raises FsI2PError on a bad value or when the checkpoint has no neighbour limits.
     """

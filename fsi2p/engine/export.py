@@ -5,8 +5,8 @@ without optimizer/scheduler/RNG state. ``--half`` stores floating-point tensors 
 cast back to the model's dtype on load, so ``fsi2p eval`` / ``register`` take the file as it is. This is how
 ``fsi2p/assets/demo.safetensors`` was made. Paths of the training machine are not kept (``data.root`` and
 ``train.init_checkpoint`` become null; the source is recorded by its last three path parts), and ``eval.*`` /
-``model.matching.*`` overrides (for example a RANSAC threshold or a number of patch correspondences chosen on the
-validation split) become the file's inference settings.
+``model.matching.*`` / ``model.patches.stride`` overrides (for example a RANSAC threshold or a number of patch
+correspondences chosen on the validation split) become the file's inference settings.
 
 Given several checkpoints, the file holds their uniform average (a weight average along one run's trajectory, as in
 stochastic weight averaging, Izmailov et al. 2018, or a "model soup" of fine-tunes, Wortsman et al. 2022). The
@@ -64,8 +64,9 @@ def average_states(named_states: Iterable[tuple[str, dict[str, torch.Tensor]]]) 
 
 def export_weights(src: str | os.PathLike | list[str | os.PathLike], dst: str | os.PathLike, half: bool = False,
                    overrides: list[str] | tuple[str, ...] = ()) -> Path:
-    """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``; ``eval.*`` /
-    ``model.matching.*`` overrides applied); several sources are averaged (:func:`average_states`). Returns ``dst``."""
+    """Write ``src``'s weights and config to ``dst`` (floating tensors as fp16 when ``half``; inference-only
+    overrides, :func:`fsi2p.config.is_inference_key`, applied); several sources are averaged
+    (:func:`average_states`). Returns ``dst``."""
     from fsi2p.config import apply_overrides, is_inference_key
     from fsi2p.engine import checkpoint as ckpt
     from fsi2p.engine.checkpoint import find_weights

@@ -278,6 +278,16 @@ class TrainConfig:
     keep_step_checkpoints: bool = False  # also keep each periodic and the final save as checkpoints/step-N/
     device: str = "auto"  # "auto" = cuda (LOCAL_RANK under torchrun) when available, else cpu
     find_unused_parameters: bool = False  # DDP; needed when some branches get no gradient
+    # top-level modules kept fixed (no gradient, eval mode, weights bit-identical after training), e.g.
+    # [image_backbone, point_backbone]; the names are the model's (an unknown one is an error listing them)
+    freeze: tuple[str, ...] = ()
+    # a folder (outside the repository) where the frozen backbones' outputs are stored once per pair (fp16) and
+    # read instead of running them; needs image_backbone and point_backbone in train.freeze. Entries are keyed by
+    # the frozen weights, the pair's files (size and mtime) and every data setting that shapes the backbone inputs
+    feature_cache: str | None = None
+    # augmentation draws stored per training pair with a feature cache: epoch e reads draw e mod cache_draws (the
+    # random subset, rigid jitter and colour of a draw are fixed; validation and test pairs have one draw)
+    cache_draws: int = 1
     # the model's parameter-free per-batch work (patches, point partition, coarse ground truth) runs in the
     # data-loader workers after collate instead of on the compute threads; the same numbers either way
     precompute_geometry: bool = True
@@ -772,6 +782,12 @@ def validate_config(cfg: Config) -> None:
     positive("train.val_every", t.val_every)
     positive("train.max_val_pairs", t.max_val_pairs, allow_none=True)
     positive("train.checkpoint_every", t.checkpoint_every, allow_none=True)
+    positive("train.cache_draws", t.cache_draws)
+    if t.feature_cache:
+        lacking = [n for n in ("image_backbone", "point_backbone") if n not in t.freeze]
+        if lacking:
+            raise FsI2PError(f"train.feature_cache stores the backbones' outputs, so train.freeze must hold "
+                             f"{' and '.join(lacking)} (got {list(t.freeze)})")
     if t.weight_decay < 0:
         raise FsI2PError(f"train.weight_decay must be >= 0, got {t.weight_decay}")
     for prefix, factor in t.lr_multipliers:

@@ -95,6 +95,8 @@ class Batch:
     feats: (N_0, 1) float32 ones (the baseline's input point feature).
     corr_pixels: (C, 2) int64 (u, v) / corr_indices: (C,) int64 into stage 0, ground-truth correspondences or None.
     pixel_scale: factor for pixel radii given at the reference width (W / data.pixel_reference_width).
+    features: the backbones' outputs (``fsi2p.models.model.BackboneFeatures``) read from a feature cache, or None
+        (the model runs its backbones); with them, neighbors / subsampling / upsampling / feats may be empty.
     geometry: the network's parameter-free per-batch quantities (``fsi2p.models.model.BatchGeometry``) when the
         trainer's loader precomputed them, else None (the model computes them in its forward).
     meta: scene / ids / file names, never tensors the model needs.
@@ -113,6 +115,7 @@ class Batch:
     corr_pixels: Any = None
     corr_indices: Any = None
     pixel_scale: float = 1.0
+    features: Any = None
     geometry: Any = None
     meta: dict[str, Any] = field(default_factory=dict)
 

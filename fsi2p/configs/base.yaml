@@ -129,6 +129,9 @@ train:                      # sec. 6
   keep_step_checkpoints: false  # also keep each checkpoint_every save (and the last one) as checkpoints/step-N
   device: auto
   find_unused_parameters: false
+  freeze: []                # fixed modules, e.g. [image_backbone, point_backbone] (no gradient, eval mode)
+  feature_cache: null       # folder of the frozen backbones' outputs per pair (needs both backbones in freeze)
+  cache_draws: 1            # augmentation draws stored per training pair; epoch e reads draw e mod cache_draws
 eval:                       # sec. 5
   pnp_backend: opencv
   pnp_iterations: 50000

@@ -536,7 +536,7 @@ class Trainer:
             batches = iter(loader)  # first: the loader draws its base seed here, as in a pass of one set alone
             streams = {prefix: _RngStream(self.device) for prefix, _ in sets}
             for batch in batches:
-                batch = _to_device(batch, self.device)
+                batch = self._features(_to_device(batch, self.device))
                 for prefix, weights in sets:
                     swap = weights.swapped_in(core) if weights is not None else contextlib.nullcontext()
                     with streams[prefix].active(), swap:
@@ -585,8 +585,13 @@ class Trainer:
         if hasattr(model, "set_speed_options") and (tc.channels_last or tc.compile):
             model.set_speed_options(channels_last=tc.channels_last, compile=tc.compile)
         self.core = model
+        self.cache = None  # train.feature_cache, opened in fit
         if last is None and tc.init_checkpoint:
             self._initialise(model, tc.init_checkpoint)
+        if tc.freeze:
+            if not hasattr(model, "freeze"):
+                raise FsI2PError(f"train.freeze: {type(model).__name__} has no freeze(names)")
+            model.freeze(tc.freeze)
         self.optimizer = torch.optim.Adam(parameter_groups(model, tc.lr_multipliers), lr=tc.lr,
                                           weight_decay=tc.weight_decay)
         self.last_val: dict[str, float] = {}
@@ -632,6 +637,24 @@ class Trainer:
                 shutil.rmtree(stale, ignore_errors=True)
         return MetricsLogger(self.run_dir, enabled=self.dist.is_main, keep_until_step=resumed_at)
 
+    def _use_feature_cache(self, dataset: SeededDataset, collate: Callable, draws: int) -> Callable:
+        """Put a :class:`~fsi2p.engine.feature_cache.CachedPairs` inside ``dataset``; returns the loader's collate."""
+        from fsi2p.engine import feature_cache as fc
+
+        if self.cache is None:
+            self.cache = fc.FeatureCache(self.cfg.train.feature_cache, self.core, fc.collate_settings(collate))
+            self.info(f"feature cache {self.cache.dir}")
+        dataset.dataset = fc.CachedPairs(dataset.dataset, collate, self.cache, draws)
+        return fc.first_item
+
+    def _features(self, batch: Any) -> Any:
+        """With a feature cache: a missed entry is encoded by the frozen backbones and stored."""
+        if self.cache is None:
+            return batch
+        from fsi2p.engine.feature_cache import fill_features
+
+        return fill_features(self.core, batch)
+
     # ---- the loop: fit -> train_epoch -> train_step / optimizer_step
     def fit(self) -> TrainResult:
         model, train_ds, val_ds, pos = self._setup()
@@ -639,11 +662,16 @@ class Trainer:
         self.ddp = wrap_model(model, self.dist, tc.find_unused_parameters)
         self.logger = self._start_run_dir(pos.step if self.resumed else None)
         self.train_collate = self.data.collate(cfg, cfg.data.train_split)  # after calibration: it needs the limits
+        val_collate = self.data.collate(cfg, cfg.data.val_split) if val_ds is not None else None
+        if tc.feature_cache:  # the datasets yield stored batches (or full ones to encode and store)
+            self.train_collate = self._use_feature_cache(train_ds, self.train_collate, tc.cache_draws)
+            if val_ds is not None:
+                val_collate = self._use_feature_cache(val_ds, val_collate, 1)
         self.sampler = ResumableSampler(train_ds, self.dist.world_size, self.dist.rank, seed=tc.seed, shuffle=True)
         self.val_loader = None
         if val_ds is not None:
             self.val_loader = self._loader(val_ds, ShardSampler(len(val_ds), self.dist.world_size, self.dist.rank),
-                                           self.data.collate(cfg, cfg.data.val_split), derive_seed(tc.seed, 3))
+                                           val_collate, derive_seed(tc.seed, 3))
         self.info(f"{len(train_ds)} train / {0 if val_ds is None else len(val_ds)} val pairs, "
                   f"{self.dist.world_size} process(es) on {self.device}, effective batch "
                   f"{self.dist.world_size * tc.grad_accumulation}, stop at "
@@ -730,7 +758,7 @@ class Trainer:
     def train_step(self, batch: Any, group: dict[str, float], group_size: int, *, sync: bool,
                    pos: _Position) -> float:
         """Forward, losses and backward of one micro-batch (gradients averaged over its accumulation group)."""
-        batch = _to_device(batch, self.device)
+        batch = self._features(_to_device(batch, self.device))
         with no_sync(self.ddp, skip=not sync):
             with autocast(self.cfg.train.amp, self.device):
                 outputs = self.ddp(batch)
@@ -805,10 +833,12 @@ class Trainer:
 def parameter_groups(model: nn.Module, multipliers: tuple[tuple[str, float], ...]) -> list[dict[str, Any]]:
     """Adam parameter groups: the parameters no prefix of ``train.lr_multipliers`` names (factor 1, first, so
     that group 0 carries the base lr), then one group per ``(name prefix, factor)`` (first match wins;
-    ``lr_scale`` = factor); without multipliers one group of every parameter in ``model.parameters()`` order (the
-    reference). A prefix that names no parameter is an error (a typo would otherwise go unnoticed)."""
+    ``lr_scale`` = factor); without multipliers one group of every trainable parameter in ``model.parameters()``
+    order (the reference; ``train.freeze`` leaves the frozen ones out). A prefix that names no parameter is an error (a typo would otherwise go unnoticed)."""
     groups: list[list[nn.Parameter]] = [[] for _ in range(len(multipliers) + 1)]
     for name, param in model.named_parameters():
+        if not param.requires_grad:  # train.freeze
+            continue
         hit = next((i + 1 for i, (prefix, _) in enumerate(multipliers) if name.startswith(prefix)), 0)
         groups[hit].append(param)
     for (prefix, _), params in zip(multipliers, groups[1:]):

@@ -164,13 +164,16 @@ class DinoFeatures(nn.Module):
         self.vit.eval()  # frozen: always in inference mode
         return self
 
-    def forward(self, image: Tensor, grid: tuple[int, int]) -> Tensor:
+    @torch.no_grad()
+    def tokens(self, image: Tensor, grid: tuple[int, int]) -> Tensor:
+        """The frozen ViT's final-norm patch tokens (B, D, h, w) on the (h, w) grid (what a feature cache stores)."""
         x = image.expand(-1, 3, -1, -1) if image.shape[1] == 1 else image[:, :3]
         p = self.vit.patch
         x = F.interpolate(x, size=(grid[0] * p, grid[1] * p), mode="bilinear", align_corners=False)
-        with torch.no_grad():
-            tokens = self.vit((x - self.mean) / self.std)
-        return self.proj(tokens)
+        return self.vit((x - self.mean) / self.std)
+
+    def forward(self, image: Tensor, grid: tuple[int, int]) -> Tensor:
+        return self.proj(self.tokens(image, grid))
 
 
 def build_dinov2_encoder(backbone_cfg: Any, out_channels: int) -> DinoFeatures:

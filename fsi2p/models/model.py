@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsi2p.config import ModelConfig
+from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import back_project, pixel_grid
 from fsi2p.models.image_backbone import ImageBackbone
 from fsi2p.models.layers import gather_padded
@@ -50,6 +51,32 @@ class ImagePatches:
 
     def to(self, device: Any) -> "ImagePatches":
         return ImagePatches([x.to(device) for x in self.pixel_indices], self.node_masks.to(device), self.offsets)
+
+
+@dataclass
+class BackboneFeatures:
+    """What the backbones hand to the rest of the network (all the trainable part after them reads).
+
+    img_fine (1, Cf, H, W) the image backbone's full-resolution map; img_coarse (1, Cc, H/8, W/8) its 1/8 map;
+    pcd_fine (N0, Cf) and pcd_coarse (N3, Cp) the point backbone's first and last stage; dino (1, D, H/8, W/8) the
+    frozen DINOv2 patch tokens (before the trainable projection) or None. ``train.feature_cache`` stores these.
+    """
+
+    img_fine: Tensor
+    img_coarse: Tensor
+    pcd_fine: Tensor
+    pcd_coarse: Tensor
+    dino: Tensor | None = None
+
+    def to(self, device: Any, dtype: torch.dtype | None = None) -> "BackboneFeatures":
+        def move(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x.to(device=device, dtype=dtype or x.dtype)
+
+        return BackboneFeatures(*(move(getattr(self, k)) for k in BACKBONE_FEATURE_KEYS))  # type: ignore[arg-type]
+
+
+BACKBONE_FEATURE_KEYS = ("img_fine", "img_coarse", "pcd_fine", "pcd_coarse", "dino")
+BACKBONES = ("image_backbone", "point_backbone")  # what train.feature_cache replaces by stored outputs
 
 
 @dataclass
@@ -104,6 +131,7 @@ class I2PModel(nn.Module):
         self.coarse_loss = self.precompute.coarse_loss
         self.fine_loss = FineLoss(cfg.loss.fine)
         self.channels_last = False  # set_speed_options
+        self.frozen: tuple[str, ...] = ()  # freeze()
         self.dino = None  # built last, so every other module's initialisation is the ResNet-only model's
         if b.image_encoder == "dinov2":
             from fsi2p.models.dinov2 import build_dinov2_encoder  # frozen ViT from local weights
@@ -124,7 +152,42 @@ class I2PModel(nn.Module):
         if compile:
             self.fusion.compile(dynamic=True)
 
+    def freeze(self, names: tuple[str, ...] | list[str]) -> None:
+        """Fix the named top-level modules (``train.freeze``): no gradient, always in eval mode; their weights stay
+        bit-identical through training. Unknown names raise FsI2PError listing the modules that have weights."""
+        known = [n for n, m in self.named_children() if any(True for _ in m.parameters())]
+        for name in names:
+            if name not in known:
+                raise FsI2PError(f"train.freeze: no module {name!r} in this model (modules with weights: "
+                                 f"{', '.join(known)})")
+            for p in getattr(self, name).parameters():
+                p.requires_grad_(False)
+        self.frozen = tuple(dict.fromkeys(self.frozen + tuple(names)))
+        self.train(self.training)
+
+    def train(self, mode: bool = True) -> "I2PModel":
+        super().train(mode)
+        for name in self.frozen:
+            getattr(self, name).eval()
+        return self
+
     # ------------------------------------------------------------------------------------------------ encoding
+    def encode(self, batch: Any) -> BackboneFeatures:
+        """The backbones on one batch (no gradient through frozen ones). See :class:`BackboneFeatures`."""
+        image = batch.image
+        grad = torch.is_grad_enabled()
+        with torch.set_grad_enabled(grad and "image_backbone" not in self.frozen):
+            img_maps = self.image_backbone(image.contiguous(memory_format=torch.channels_last)
+                                           if self.channels_last else image)
+        dino = None
+        if self.dino is not None:
+            absolute = image if batch.image_mean is None else image + batch.image_mean.view(-1, 1, 1, 1)
+            dino = self.dino.tokens(absolute, tuple(img_maps[-1].shape[-2:]))
+        with torch.set_grad_enabled(grad and "point_backbone" not in self.frozen):
+            pcd_maps = self.point_backbone(batch.feats, batch.points, batch.neighbors, batch.subsampling,
+                                           batch.upsampling)
+        return BackboneFeatures(img_maps[0], img_maps[-1], pcd_maps[0], pcd_maps[-1], dino)
+
     def geometry(self, batch: Any, ground_truth: bool = False) -> BatchGeometry:
         """``batch.geometry`` when it was precomputed, else :class:`GeometryPrecompute`'s (see there)."""
         pre = getattr(batch, "geometry", None)
@@ -132,6 +195,7 @@ class I2PModel(nn.Module):
 
     def forward(self, batch: Any) -> dict[str, Any]:
         """batch: :class:`fsi2p.records.Batch` (batch size 1). Returns features, patches and, in eval mode, matches.
+        With ``batch.features`` (stored backbone outputs, :class:`BackboneFeatures`) the backbones do not run.
 
         Keys: img_feats_c (M, d) and pcd_feats_c (N3, d) L2-normalised; similarity (M, N3) coarse score map;
         img_feats_f (H*W, Cf), pcd_feats_f (N0, Cf) L2-normalised; img_points (H*W, 3) camera frame (zeros without
@@ -140,19 +204,13 @@ class I2PModel(nn.Module):
         interaction runs; in eval mode also corr_pixels (M', 2) float (u, v), corr_points (M', 3) cloud frame,
         corr_scores (M',), coarse_img_idx, coarse_pcd_idx.
         """
-        image = batch.image
-        width = image.shape[-1]
-        points = batch.points
-
-        img_maps = self.image_backbone(image.contiguous(memory_format=torch.channels_last)
-                                       if self.channels_last else image)
+        width = batch.image.shape[-1]
+        feats = batch.features if getattr(batch, "features", None) is not None else self.encode(batch)
+        img_coarse = feats.img_coarse
         if self.dino is not None:  # DINOv2 patch tokens added to the 1/8 map (zero at initialisation)
-            img_maps = list(img_maps)
-            absolute = image if batch.image_mean is None else image + batch.image_mean.view(-1, 1, 1, 1)
-            img_maps[-1] = img_maps[-1] + self.dino(absolute, tuple(img_maps[-1].shape[-2:]))
-        pcd_maps = self.point_backbone(batch.feats, points, batch.neighbors, batch.subsampling, batch.upsampling)
+            img_coarse = img_coarse + self.dino.proj(feats.dino)
 
-        img_tokens, pcd_tokens = self.fusion(img_maps[-1], pcd_maps[-1], points[-1])
+        img_tokens, pcd_tokens = self.fusion(img_coarse, feats.pcd_coarse, batch.points[-1])
         level_maps, _ = self.pyramid(tokens_to_map(img_tokens, tuple(self.cfg.patches.coarse_size)))
         out: dict[str, Any] = {}
         if self.interaction is not None:
@@ -165,8 +223,8 @@ class I2PModel(nn.Module):
         geo = self.geometry(batch)
         out.update(
             img_feats_c=img_c, pcd_feats_c=pcd_c, similarity=similarity,
-            img_feats_f=F.normalize(img_maps[0][0].flatten(1).t(), dim=1),
-            pcd_feats_f=F.normalize(pcd_maps[0], dim=1),
+            img_feats_f=F.normalize(feats.img_fine[0].flatten(1).t(), dim=1),
+            pcd_feats_f=F.normalize(feats.pcd_fine, dim=1),
             img_points=geo.img_points, img_masks=geo.img_masks, patches=geo.patches,
             pcd_node_knn_indices=geo.pcd_node_knn_indices, pcd_node_knn_masks=geo.pcd_node_knn_masks,
             pcd_node_masks=geo.pcd_node_masks, geometry=geo,

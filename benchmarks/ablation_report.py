@@ -1,6 +1,7 @@
 """The paper's ablation tables with our numbers beside the paper's: Table 2 (M1-M7), the fixed-depth table, the
-Mamba / Transformer / Swin substitution and the Sweep token orders, mean ± spread over seeds, plus the depth
-distribution DLAS picked, the image/point coarse-feature MMD and the seconds per training step of each variant.
+Mamba / Transformer / Swin substitution and the Sweep token orders, mean ± spread over seeds, the paired difference
+to a reference row with a 95 % interval over seeds, a verdict per claim of the paper, plus the depth distribution
+DLAS picked, the image/point coarse-feature MMD, the seconds per training step and peak memory of each variant.
 
     python benchmarks/ablation_report.py --runs runs/abl/* --eval eval-1500 --steps 1500 \
         --out benchmarks/results/table2-seen
@@ -10,7 +11,10 @@ Each run folder holds ``config.yaml`` and ``metrics.csv`` (the trainer's) and ``
 DLAS, fixed depth, layer type, token order), so the folder names are free; the runs of one variant are its seeds.
 Other config differences (learning rate, data, steps) are not told apart: pass the runs of one recipe.
 A variant may appear in several tables (M4 is also "fixed depth 2" and the Mamba row of the substitution table).
-Spread = sample standard deviation over the seeds (n ≥ 2), shown as ``mean ± sd (n)``.
+Spread = sample standard deviation over the seeds (n ≥ 2), shown as ``mean ± sd (n)``. Paired difference: the
+runs of two variants with the same ``train.seed`` share their initialisation and data order (benchmarks/matchers.py),
+so the difference is taken per seed; its interval is the t interval of the per-seed differences (n - 1 degrees of
+freedom). Peak memory: the training process's peak resident set, from ``runner.json`` (benchmarks/matchers.py).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import statistics
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +43,7 @@ TABLE2_FLAGS = {"M1": (False, False, True, False), "M2": (False, False, False, F
 PAPER_FIXED_DEPTH = {0: 56.4, 1: 63.2, 2: 68.2, 3: 67.7, "dynamic": 72.9}
 PAPER_LAYER_TYPE = {"mamba": (69.9, 6327, 0.312), "transformer": (65.8, 8134, 0.502), "swin": (69.7, 7932, 0.481)}
 METRICS = ("test_ir", "test_fmr", "test_rr")
+PAIRED = ("test_pir", "test_ir", "test_fmr", "test_rr")
 
 
 @dataclass(frozen=True)
@@ -119,6 +125,62 @@ def _eval_extras(run: Path, eval_name: str) -> dict[str, Any]:
     return {"depths": summary.get("depths"), "mmd": mmd.get("mean")}
 
 
+def _peak_memory(run: Path) -> float | None:
+    """The largest peak resident set (MiB) of the run's training invocations (runner.json), or None."""
+    path = run / "runner.json"
+    if not path.is_file():
+        return None
+    values = [r.get("max_rss_mib") for r in json.loads(path.read_text()).get("train", [])]
+    values = [float(v) for v in values if v is not None]
+    return max(values) if values else None
+
+
+def paired_difference(entry: dict[str, Any] | None, ref: dict[str, Any] | None, key: str) -> dict[str, Any]:
+    """``entry`` minus ``ref`` on ``key``, seed by seed (seeds both have): mean, 95 % t interval, n, values."""
+    empty = {"mean": None, "lo": None, "hi": None, "n": 0, "values": []}
+    if entry is None or ref is None:
+        return empty
+    diffs = []
+    for seed, row in sorted(entry["by_seed"].items()):
+        other = ref["by_seed"].get(seed)
+        a, b = row.get(key), None if other is None else other.get(key)
+        if a is not None and b is not None and math.isfinite(float(a)) and math.isfinite(float(b)):
+            diffs.append(float(a) - float(b))
+    if not diffs:
+        return empty
+    mean = statistics.fmean(diffs)
+    if len(diffs) < 2:
+        return {"mean": mean, "lo": None, "hi": None, "n": 1, "values": diffs}
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, len(diffs) - 1)) * statistics.stdev(diffs) / math.sqrt(len(diffs))
+    return {"mean": mean, "lo": mean - half, "hi": mean + half, "n": len(diffs), "values": diffs}
+
+
+def _diff_cell(d: dict[str, Any], scale: float = 100.0) -> str:
+    if d["mean"] is None:
+        return "–"
+    text = f"{d['mean'] * scale:+.1f}"
+    if d["lo"] is not None:
+        text += f" [{d['lo'] * scale:+.1f}, {d['hi'] * scale:+.1f}]"
+    return text + f" ({d['n']})"
+
+
+def verdict(d: dict[str, Any], claim: str, effect: str = "RR") -> str:
+    """One sentence: the claim is supported (interval above 0), contradicted (below 0) or inconclusive."""
+    if d["mean"] is None:
+        return f"{claim}: not run."
+    size = f"{effect} {d['mean'] * 100:+.1f} points"
+    if d["lo"] is None:
+        return f"{claim}: inconclusive at this scale ({size}, one seed, no interval)."
+    ci = f"95 % interval [{d['lo'] * 100:+.1f}, {d['hi'] * 100:+.1f}] over {d['n']} seeds"
+    if d["lo"] > 0:
+        return f"{claim}: supported ({size}, {ci})."
+    if d["hi"] < 0:
+        return f"{claim}: not supported, the opposite holds ({size}, {ci})."
+    return f"{claim}: inconclusive at this scale ({size}, {ci} includes 0)."
+
+
 def pooled_depths(depths: list[dict[str, Any] | None]) -> list[list[float]] | None:
     """Per-level depth percentages pooled over the seeds' evals (counts added), or None without DLAS records."""
     records = [d for d in depths if d]
@@ -142,6 +204,7 @@ def collect(runs: list[Path], eval_name: str, steps: int | None) -> list[dict[st
         row = run_row(run, eval_name, steps)
         row.update(_eval_extras(run, eval_name))
         row["seed"] = cfg.train.seed
+        row["max_rss_mib"] = _peak_memory(run)
         groups.setdefault(variant_of(cfg), []).append(row)
     out = []
     for v, rows in groups.items():
@@ -149,8 +212,9 @@ def collect(runs: list[Path], eval_name: str, steps: int | None) -> list[dict[st
                                  "seeds": [r["seed"] for r in rows], "steps": sorted({r["steps"] for r in rows}),
                                  "table2": table2_label(v), "fixed_depth": fixed_depth_key(v),
                                  "layer_type": layer_type_key(v), "token_order": token_order_key(v),
-                                 "depths_percent": pooled_depths([r["depths"] for r in rows])}
-        for key in METRICS + ("test_rre", "test_rte", "test_pir", "mmd", "sec_per_iter"):
+                                 "depths_percent": pooled_depths([r["depths"] for r in rows]),
+                                 "by_seed": {int(r["seed"]): {k: r.get(k) for k in PAIRED} for r in rows}}
+        for key in METRICS + ("test_rre", "test_rte", "test_pir", "mmd", "sec_per_iter", "max_rss_mib"):
             entry[key] = mean_sd([r.get(key) for r in rows])
         out.append(entry)
     return out
@@ -183,13 +247,15 @@ def _stat(entry: dict[str, Any] | None, key: str) -> dict[str, Any]:
 
 def table2_markdown(entries: list[dict[str, Any]]) -> list[str]:
     lines = ["## Table 2: modules (ours: mean ± sd (seeds); paper: RGB-D Scenes V2)", "",
-             "| Exp. | Focus | Sweep | HTS | DLAS | IR % | FMR % | RR % | s/step | MMD | paper IR / FMR / RR |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| Exp. | Focus | Sweep | HTS | DLAS | IR % | FMR % | RR % | ΔRR vs M1 [95 %] | s/step | MMD | "
+             "paper IR / FMR / RR |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    m1 = _find(entries, "table2", "M1")
     for label, flags in TABLE2_FLAGS.items():
         e = _find(entries, "table2", label)
         ir, fmr, rr = PAPER_TABLE2[label]
         lines.append(f"| {label} | " + " | ".join(_mark(f) for f in flags) + " | "
                      + " | ".join(_cell(_stat(e, k)) for k in METRICS)
+                     + f" | {_diff_cell(paired_difference(e, m1, 'test_rr'))}"
                      + f" | {_cell(_stat(e, 'sec_per_iter'), 1.0, 2)} | {_cell(_stat(e, 'mmd'), 1.0, 3)}"
                      + f" | {ir} / {fmr} / {rr} |")
     return lines
@@ -243,13 +309,67 @@ def depth_markdown(entries: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def headline_markdown(entries: list[dict[str, Any]]) -> list[str]:
+    """M1 against M7 with every column of the comparison."""
+    m1, m7 = _find(entries, "table2", "M1"), _find(entries, "table2", "M7")
+    lines = ["## Headline: the baseline (M1) against FS-I2P (M7)", "",
+             "| | coarse PIR % | IR % | FMR % | RR % | ΔIR vs M1 [95 %] | ΔRR vs M1 [95 %] | s/step | peak MiB | "
+             "paper IR / FMR / RR |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for label, e in (("M1", m1), ("M7", m7)):
+        ir, fmr, rr = PAPER_TABLE2[label]
+        lines.append(f"| {label} | " + " | ".join(_cell(_stat(e, k)) for k in ("test_pir", *METRICS))
+                     + f" | {_diff_cell(paired_difference(e, m1, 'test_ir'))}"
+                     + f" | {_diff_cell(paired_difference(e, m1, 'test_rr'))}"
+                     + f" | {_cell(_stat(e, 'sec_per_iter'), 1.0, 2)} | {_cell(_stat(e, 'max_rss_mib'), 1.0, 0)}"
+                     + f" | {ir} / {fmr} / {rr} |")
+    return lines
+
+
+def _best_fixed_depth(entries: list[dict[str, Any]]) -> dict[str, Any] | None:
+    fixed = [e for e in entries if isinstance(e["fixed_depth"], int) and e["fixed_depth"] > 0
+             and e["test_rr"]["mean"] is not None]
+    return max(fixed, key=lambda e: e["test_rr"]["mean"]) if fixed else None
+
+
+def claims(entries: list[dict[str, Any]]) -> list[tuple[str, dict[str, Any] | None, dict[str, Any] | None]]:
+    """(claim, variant, reference): the claim holds when the variant's RR exceeds the reference's."""
+    t2: Callable[[str], dict[str, Any] | None] = lambda label: _find(entries, "table2", label)  # noqa: E731
+    depth: Callable[[int | str], dict[str, Any] | None] = lambda k: _find(entries, "fixed_depth", k)  # noqa: E731
+    best = _best_fixed_depth(entries)
+    return [
+        ("FS-I2P beats the baseline (M7 > M1)", t2("M7"), t2("M1")),
+        ("HTS helps the baseline (M1 > M2)", t2("M1"), t2("M2")),
+        ("Sweep helps (M3 > M1)", t2("M3"), t2("M1")),
+        ("Focus helps on top of Sweep (M4 > M3)", t2("M4"), t2("M3")),
+        ("Sweep helps on top of Focus (M4 > M5)", t2("M4"), t2("M5")),
+        ("HTS helps under DLAS (M7 > M6)", t2("M7"), t2("M6")),
+        ("DLAS beats fixed depth 2 (M7 > M4)", t2("M7"), t2("M4")),
+        ("the fixed depths peak at 2 (depth 2 > depth 1)", depth(2), depth(1)),
+        ("the fixed depths peak at 2 (depth 2 > depth 3)", depth(2), depth(3)),
+        (f"DLAS beats the best fixed depth ({'depth ' + str(best['fixed_depth']) if best else 'none run'})",
+         t2("M7"), best),
+        ("Mamba beats a Transformer at depth 2", _find(entries, "layer_type", "mamba"),
+         _find(entries, "layer_type", "transformer")),
+        ("Mamba beats Swin at depth 2", _find(entries, "layer_type", "mamba"), _find(entries, "layer_type", "swin")),
+    ]
+
+
+def verdict_markdown(entries: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Verdicts (test RR, paired by seed)", ""]
+    for claim, entry, ref in claims(entries):
+        if entry is None or ref is None:
+            continue
+        lines.append(f"- {verdict(paired_difference(entry, ref, 'test_rr'), claim)}")
+    return lines if len(lines) > 2 else lines + ["No claim has both of its variants run."]
+
+
 def markdown(entries: list[dict[str, Any]], command: str) -> str:
     steps = sorted({s for e in entries for s in e["steps"]})
     lines = [f"`{command}`", "", f"Training steps of the runs: {', '.join(map(str, steps)) or '–'}. "
              "Cells: mean ± sample sd over the seeds (number of seeds); \"not run\" where no run has that variant.",
              ""]
-    for part in (table2_markdown, fixed_depth_markdown, layer_type_markdown, token_order_markdown,
-                 depth_markdown):
+    for part in (headline_markdown, verdict_markdown, table2_markdown, fixed_depth_markdown, layer_type_markdown,
+                 token_order_markdown, depth_markdown):
         lines += part(entries) + [""]
     return "\n".join(lines)
 

@@ -91,7 +91,7 @@ def arm_overrides(args: argparse.Namespace, init_file: Path, init_cfg: Config, v
         raise SystemExit(f"error: {args.init} stores no neighbour limits")
     return [*RECIPE, *variant_overrides(variant), f"train.init_checkpoint={init_file}", f"train.seed={seed}",
             f"train.max_iterations={args.steps}", f"train.feature_cache={args.cache}",
-            f"train.cache_draws={args.draws}", f"data.neighbor_limits={json.dumps(limits)}"]
+            f"train.cache_draws={args.draws}", f"data.neighbor_limits={json.dumps(limits)}", *args.set]
 
 
 def launch(cmd: list[str], log: Path, threads: int = 1) -> dict[str, Any]:
@@ -181,6 +181,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--split", default="test", help="split the arms are evaluated on")
     p.add_argument("--eval-name", default="eval-test", help="evaluation folder inside each run")
     p.add_argument("--jobs", type=int, default=2, help="arms at a time (one thread each)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a config override for every arm, after the recipe and the variant (repeatable)")
     p.add_argument("--fill-shard", default=None, help=argparse.SUPPRESS)  # internal: "i/n"
     p.add_argument("--no-eval", action="store_true", help="train only")
     return p.parse_args(argv)

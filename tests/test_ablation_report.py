@@ -72,9 +72,12 @@ def test_report_writes_the_paper_tables_with_missing_rows_marked(tmp_path: Path)
     out = tmp_path / "table"
     assert report.main(["--runs", *map(str, runs), "--eval", "eval", "--out", str(out)]) == 0
     text = out.with_suffix(".md").read_text()
-    assert "| M1 | ✗ | ✗ | ✓ | ✗ | 12.5 ± 3.5 (2) | 90.0 ± 0.0 (2) | 25.0 ± 7.1 (2) | 1.10 ± 0.14 (2) |" in text
+    assert ("| M1 | ✗ | ✗ | ✓ | ✗ | 12.5 ± 3.5 (2) | 90.0 ± 0.0 (2) | 25.0 ± 7.1 (2) | +0.0 [+0.0, +0.0] (2) | "
+            "1.10 ± 0.14 (2) |") in text
     assert "| 32.4 / 90.8 / 56.4 |" in text
-    assert "| M2 | ✗ | ✗ | ✗ | ✗ | not run | not run | not run |" in text
+    assert "| M2 | ✗ | ✗ | ✗ | ✗ | not run | not run | not run | – |" in text
+    assert "| M7 | 80.0 (1) | 20.0 (1) | 90.0 (1) | 40.0 (1) | +10.0 (1) | +20.0 (1) |" in text  # headline
+    assert "- FS-I2P beats the baseline (M7 > M1): inconclusive at this scale (RR +20.0 points, one seed" in text
     assert "| dynamic (DLAS) | 20.0 (1) | 40.0 (1) | 2.00 (1) | 72.9 |" in text
     assert "| M7 | 1 | 25.0 | 75.0 |" in text
     data = json.loads(out.with_suffix(".json").read_text())
@@ -98,3 +101,23 @@ def test_runs_table_shares_the_report_scaffolding(tmp_path: Path, capsys: pytest
     assert "| m1-s0 | ablation-m1 | 40 | 1.00 |" in out.with_suffix(".md").read_text()
     assert table.main(["--runs", str(runs[0]), "--eval", "eval-9", "--out", str(tmp_path / "t")]) == 2
     assert "runs_table: no eval-9/metrics.json" in capsys.readouterr().err
+
+
+def test_paired_differences_take_the_same_seeds_and_give_a_t_interval(tmp_path: Path) -> None:
+    runs = [make_run(tmp_path, f"m1-s{s}", "ablation-m1", s, rr, 1.0) for s, rr in ((0, 0.20), (1, 0.30), (2, 0.25))]
+    runs += [make_run(tmp_path, f"m7-s{s}", "ablation-m7", s, rr, 2.0) for s, rr in ((0, 0.30), (1, 0.42), (2, 0.33))]
+    runs.append(make_run(tmp_path, "m7-s9", "ablation-m7", 9, 0.90, 2.0))  # no M1 run of seed 9: not paired
+    (runs[0] / "runner.json").write_text(json.dumps({"train": [{"max_rss_mib": 700.0}, {"max_rss_mib": 710.0}]}))
+    entries = report.collect(runs, "eval", None)
+    m1 = next(e for e in entries if e["table2"] == "M1")
+    m7 = next(e for e in entries if e["table2"] == "M7")
+    d = report.paired_difference(m7, m1, "test_rr")
+    assert d["n"] == 3 and d["values"] == pytest.approx([0.10, 0.12, 0.08])
+    # t(0.975, 2) = 4.303; sd of the differences = 0.02; half width 4.303 * 0.02 / sqrt(3)
+    assert d["lo"] == pytest.approx(0.10 - 0.049688, abs=1e-5) and d["hi"] == pytest.approx(0.10 + 0.049688, abs=1e-5)
+    assert m1["max_rss_mib"]["values"] == [710.0]
+    assert report.verdict(d, "claim").startswith("claim: supported (RR +10.0 points, 95 % interval [+5.0, +15.0]")
+    flat = {"mean": 0.01, "lo": -0.02, "hi": 0.04, "n": 3}
+    assert "inconclusive at this scale" in report.verdict(flat, "claim")
+    worse = {"mean": -0.05, "lo": -0.08, "hi": -0.02, "n": 3}
+    assert "not supported, the opposite holds" in report.verdict(worse, "claim")

@@ -4,6 +4,7 @@ run on a warm cache trains exactly as the run that filled it."""
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -158,3 +159,33 @@ def test_bad_freeze_and_cache_keys_are_one_line_errors(data, tmp_path, capsys):
     assert main(["--out", str(tmp_path / "c"), *base, "train.cache_draws=0"]) == 2
     assert "train.cache_draws must be > 0" in capsys.readouterr().err
     assert not np.any([(tmp_path / n / "checkpoints").exists() for n in "abc"])
+
+
+def test_the_matcher_benchmark_trains_fresh_heads_on_frozen_backbones_and_writes_one_table(data, tmp_path):
+    from bench_scripts import load_benchmark
+
+    matchers = load_benchmark("matchers")
+    cfg = config(data, None)
+    seed_everything(5)
+    trained = build_model(cfg.model)
+    init = tmp_path / "init.safetensors"
+    ckpt.save_weights(init, trained, cfg)
+    out = tmp_path / "table"
+    argv = ["--init", str(init), "--data", str(data), "--variants", "m1,m7", "--seeds", "0,1", "--steps", "3",
+            "--runs", str(tmp_path / "runs"), "--cache", str(tmp_path / "cache"), "--out", str(out), "--split", "val",
+            "--set", "model.interaction.window_sizes=[4,2,1]", "--set", "model.interaction.d_state=4"]
+    assert matchers.main(argv) == 0
+    loaded = ckpt.load_weights(tmp_path / "runs" / "init-backbones.safetensors")[0]
+    assert loaded and all(k.startswith(("image_backbone.", "point_backbone.")) for k in loaded)  # nothing after them
+    for arm in ("m1-s0", "m1-s1", "m7-s0", "m7-s1"):
+        run = tmp_path / "runs" / arm
+        final = ckpt.load_weights(run / "checkpoints" / "last")[0]
+        given = trained.state_dict()
+        assert all(torch.equal(final[k], given[k]) for k in given if k.startswith("point_backbone."))
+        fresh = [k for k in given if k.startswith("fusion.") and given[k].numel() > 1]
+        assert not any(torch.equal(final[k], given[k]) for k in fresh)  # the heads did not come from --init
+        assert json.loads((run / "runner.json").read_text())["train"][0]["max_rss_mib"] > 0
+    text = out.with_suffix(".md").read_text()
+    assert "## Headline: the baseline (M1) against FS-I2P (M7)" in text and "| M7 |" in text
+    assert "(2)" in text  # two seeds per variant, paired
+    assert matchers.main(argv) == 0  # a second call finds every arm done and only rewrites the table

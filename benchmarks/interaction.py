@@ -50,18 +50,18 @@ def main(argv: list[str] | None = None) -> int:
 
     from fsi2p.config import apply_overrides, load_config
     from fsi2p.data.collate import CollateConfig, Collator, calibrate_neighbor_limits
-    from fsi2p.engine.train import _default_dataset, _to_device
+    from fsi2p.engine.sources import default_dataset
     from fsi2p.models.model import build_model
 
     base = apply_overrides(load_config(parse_spec(args.configs[0])[0]), [f"data.root={args.data}"])
-    dataset = _default_dataset(base, base.data.train_split)
+    dataset = default_dataset(base, base.data.train_split)
     items = [dataset[i] for i in range(min(args.pairs + 1, len(dataset)))]
     d = base.data
     limits = calibrate_neighbor_limits([it.cloud for it in items], voxel_size=d.voxel_size,
                                        num_stages=d.num_stages, radius_factor=d.radius_factor)
     collate = Collator(CollateConfig(grayscale=d.grayscale, num_stages=d.num_stages, voxel_size=d.voxel_size,
                                      radius_factor=d.radius_factor, neighbor_limits=list(limits)))
-    batches = [_to_device(collate([it]), torch.device(args.device)) for it in items]
+    batches = [collate([it]).to(torch.device(args.device)) for it in items]
     rows = []
     for spec in args.configs:
         name, overrides = parse_spec(spec)

@@ -31,8 +31,9 @@ import torch
 from _machine import table, write_report
 
 from fsi2p.config import apply_overrides, load_config
-from fsi2p.engine.inference import register_batch
-from fsi2p.engine.train import SeededDataset, _default_calibrate, _default_collate, _default_dataset, _fp32, autocast
+from fsi2p.engine.inference import infer
+from fsi2p.engine.precision import autocast, fp32
+from fsi2p.engine.sources import SeededDataset, default_calibrate, default_collate, default_dataset
 from fsi2p.models.layers import count_parameters
 from fsi2p.models.model import build_model
 
@@ -57,11 +58,11 @@ class Bench:
     def __init__(self, name: str, data: str, overrides: list[str], device: torch.device) -> None:
         cfg = apply_overrides(load_config(name), overrides + [f"data.root={data}"])
         self.cfg, tc, self.device = cfg, cfg.train, device
-        self.train_ds = SeededDataset(_default_dataset(cfg, cfg.data.train_split), tc.seed)
-        self.test_ds = _default_dataset(cfg, cfg.data.test_split)
+        self.train_ds = SeededDataset(default_dataset(cfg, cfg.data.train_split), tc.seed)
+        self.test_ds = default_dataset(cfg, cfg.data.test_split)
         if cfg.data.neighbor_limits is None:
-            cfg.data.neighbor_limits = _default_calibrate(cfg, self.train_ds)
-        self.collate = _default_collate(cfg, "train")
+            cfg.data.neighbor_limits = default_calibrate(cfg, self.train_ds)
+        self.collate = default_collate(cfg, "train")
         torch.manual_seed(0)
         self.model = build_model(cfg.model).to(device)
         self.model.set_speed_options(channels_last=tc.channels_last, compile=tc.compile)
@@ -79,14 +80,13 @@ class Bench:
         model.train()
         with autocast(tc.amp, self.device):
             out = model(batch)
-        loss = model.compute_loss(batch, _fp32(out))["loss"]
+        loss = model.compute_loss(batch, fp32(out))["loss"]
         self.opt.zero_grad()
         loss.backward()
         self.opt.step()
         _sync(self.device)
         t2 = time.perf_counter()
-        register_batch(model, self.collate([self.test_ds[(29 * i) % len(self.test_ds)]]),
-                       pnp_backend=self.cfg.eval.pnp_backend)
+        infer(model, self.collate([self.test_ds[(29 * i) % len(self.test_ds)]]), self.cfg.eval)
         _sync(self.device)
         t3 = time.perf_counter()
         self.batch = batch

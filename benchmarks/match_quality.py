@@ -184,7 +184,7 @@ class ReferenceFrames:
 
     def render(self, name: str, image_id: str) -> Any:
         """The Frame (render size) of image ``image_id`` = "<sequence>-<fragment>" of scene ``name``."""
-        from fsi2p.data.synth_render import render_frame
+        from fsi2p.data.synth.render import render_frame
 
         seq, frag = image_id.split("-")
         poses = sorted((self.raw / name / f"seq-{seq}").glob("frame-*.pose.txt"))

@@ -142,7 +142,7 @@ def fill_cache(args: argparse.Namespace, base_yaml: Path, overrides: list[str], 
     from tqdm import tqdm
 
     from fsi2p.engine.feature_cache import CachedPairs, FeatureCache, collate_settings, fill_features
-    from fsi2p.engine.train import _default_collate, _default_dataset
+    from fsi2p.engine.sources import default_collate, default_dataset
     from fsi2p.models.model import build_model
 
     torch.set_num_threads(1)
@@ -154,9 +154,9 @@ def fill_cache(args: argparse.Namespace, base_yaml: Path, overrides: list[str], 
     model.eval()
     splits = [(cfg.data.train_split, args.draws)] + ([(cfg.data.val_split, 1)] if cfg.data.val_split else [])
     for split, draws in splits:
-        collate = _default_collate(cfg, split)
+        collate = default_collate(cfg, split)
         cache = FeatureCache(cfg.train.feature_cache, model, collate_settings(collate))
-        pairs = CachedPairs(_default_dataset(cfg, split), collate, cache, draws)
+        pairs = CachedPairs(default_dataset(cfg, split), collate, cache, draws)
         if split == cfg.data.val_split and cfg.train.max_val_pairs is not None:
             pairs.indices = pairs.indices[:cfg.train.max_val_pairs]
         jobs = [(d, i) for d in range(draws) for i in range(shard, len(pairs), shards)]

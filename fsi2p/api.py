@@ -3,16 +3,15 @@
     from fsi2p.api import Registrator
     reg = Registrator.from_checkpoint("model.safetensors", device="auto")   # weights + config, never pickle
     out = reg(image, cloud, K)                  # image (H, W, 3) uint8 RGB, cloud (N, 3) metres, K (3, 3) of image
+    out.registered, out.reason                  # whether the pose can be trusted, and why (inliers, ratio, score)
     out.transform                               # (4, 4) cloud -> camera (p_cam = R p + t), docs/conventions.md
     out.pixels, out.points, out.inliers         # (M, 2) (u, v) in YOUR image's resolution, (M, 3), (M,) bool
     out.score, out.num_inliers, out.timings     # inlier ratio, count, {"preprocess", "model", "pnp", "total"} s
     results = reg.register_many(pairs)          # one model load for many pairs
 
-``fsi2p register --image IMG --cloud CLOUD --intrinsics K [--depth D --depth-scale 1000] [--checkpoint CKPT]
-[--pnp poselib|opencv] [--gt-pose T.txt] [--out DIR] [--device auto|cpu|cuda] [--seed S]`` prints the pose, the
-inlier count, the score and the timings (and RRE / RTE against ``--gt-pose``) and writes ``pose.txt``,
-``result.json``, ``matches.png`` and ``overlay.png`` into ``--out`` (all at the end, via a hidden folder beside it;
-nothing is left behind on an error). Exit code 0: a pose; 1: the run finished but PnP found no pose; 2: bad input.
+``fsi2p register`` (:mod:`fsi2p.cli.register`) is this class on files: exit code 0 with ``pose.txt`` when the
+pose is registered, :data:`NOT_REGISTERED` (3) with ``result.json`` saying why and no pose when it is not, 2 on bad
+input.
 
 What the model sees (the same code as training and ``fsi2p eval``):
 
@@ -41,11 +40,8 @@ whose coarsest stage keeps fewer than :data:`MIN_COARSE_NODES` nodes, and every 
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -59,11 +55,15 @@ from torch import nn
 from fsi2p.config import Config
 from fsi2p.data.clouds import check_cloud
 from fsi2p.errors import FsI2PError
-from fsi2p.geometry.camera import scaled_radius, validate_intrinsics
+from fsi2p.geometry.camera import validate_intrinsics
 from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.records import Correspondences, Pair
 
-DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo.safetensors"
+ASSETS = Path(__file__).resolve().parent / "assets"
+DEMO_CHECKPOINT = ASSETS / "demo.safetensors"  # synthetic seen rooms: what `fsi2p demo` registers
+# real Kinect-class frames (a desk, TUM RGB-D): what a user's own image most resembles, so `fsi2p register`'s default
+REGISTER_CHECKPOINT = ASSETS / "tum-desk.safetensors"
+NOT_REGISTERED = 3  # exit code of `fsi2p register` when no trusted pose came out
 MIN_POINTS = 16  # below this no pyramid is meaningful (and PnP needs >= 4 distinct points)
 MIN_COARSE_NODES = 4  # coarse patches of the cloud; fewer usually means a cloud in the wrong units
 OUTPUT_FILES = ("pose.txt", "result.json", "matches.png", "overlay.png")
@@ -83,7 +83,9 @@ class RegistrationResult:
     correspondences: pixels (M, 2) float64 (u, v) in the INPUT image's resolution, points (M, 3) float64 in the
     cloud frame, scores (M,) the model's match scores. inliers: (M,) bool PnP inliers. point_indices: (M,) int64
     rows of the input cloud (-1 when the model does not say). score: inlier ratio num_inliers / M (0 when M = 0).
-    success: PnP found a pose. timings: seconds of "preprocess", "model", "pnp", "total".
+    success: PnP found a pose. registered: the pose can be trusted (:func:`fsi2p.engine.inference.decide`: PnP found
+    it with enough inliers, inlier ratio and match score); reason: why or why not, in words. match_score: the mean
+    model score of the inlier matches. timings: seconds of "preprocess", "model", "pnp", "total".
     image_size / model_image_size: (H, W) of the input image and of what the model saw. num_points: cloud points
     the model saw (after subsampling). warnings: the scale warnings raised for this input.
     """
@@ -94,6 +96,9 @@ class RegistrationResult:
     score: float
     num_inliers: int
     success: bool
+    registered: bool
+    reason: str
+    match_score: float
     timings: dict[str, float]
     point_indices: np.ndarray
     image_size: tuple[int, int]
@@ -124,9 +129,10 @@ class RegistrationResult:
     def to_dict(self, correspondences: bool = True) -> dict[str, Any]:
         """JSON-ready summary (lists, floats); with the correspondences unless ``correspondences=False``."""
         out: dict[str, Any] = {
+            "registered": bool(self.registered), "reason": self.reason,
             "transform": np.asarray(self.transform, dtype=float).tolist(), "success": bool(self.success),
             "num_correspondences": int(len(self.inliers)), "num_inliers": int(self.num_inliers),
-            "score": float(self.score), "timings": {k: float(v) for k, v in self.timings.items()},
+            "score": float(self.score), "match_score": float(self.match_score), "timings": {k: float(v) for k, v in self.timings.items()},
             "image_size": list(self.image_size), "model_image_size": list(self.model_image_size),
             "num_points": int(self.num_points), "warnings": list(self.warnings),
         }
@@ -160,6 +166,13 @@ def check_image(image: Any, name: str = "image") -> np.ndarray:
             raise FsI2PError(f"{name}: a float image must hold values in [0, 1]")
         return np.ascontiguousarray(np.round(img * 255.0).astype(np.uint8))
     raise FsI2PError(f"{name}: unsupported dtype {img.dtype} (give uint8 RGB)")
+
+
+def check_seed(seed: Any) -> int:
+    """A RANSAC / subsampling seed: an integer in [0, 2**32); FsI2PError otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**32:
+        raise FsI2PError(f"seed must be an integer in [0, 2**32), got {seed!r}")
+    return int(seed)
 
 
 def check_depth(depth: Any, image_shape: tuple[int, int], name: str = "depth") -> np.ndarray:
@@ -271,7 +284,7 @@ class Registrator:
     def __init__(self, model: nn.Module, cfg: Config, device: str | torch.device = "cpu", *,
                  max_points: int | None = -1, warn: bool = True, source: str = "") -> None:
         from fsi2p.engine.evaluate import resolve_device
-        from fsi2p.engine.train import default_data_source
+        from fsi2p.engine.sources import default_data_source
 
         d = cfg.data
         if d.neighbor_limits is None:
@@ -288,15 +301,15 @@ class Registrator:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike | None = None, device: str = "auto", *,
                         model_builder: Callable[[Any], nn.Module] | None = None, **kwargs: Any) -> "Registrator":
-        """Load a checkpoint (``model.safetensors``, a checkpoint folder or a run folder; None = the shipped demo
-        checkpoint). Weights are safetensors and the config JSON in its metadata: nothing is unpickled.
+        """Load a checkpoint (``model.safetensors``, a checkpoint folder or a run folder; None = the shipped real-desk
+        model, as ``fsi2p register``). Weights are safetensors and the config JSON in its metadata: nothing is unpickled.
         device: "auto" (CUDA when available) | "cpu" | "cuda" | "cuda:N". kwargs go to :class:`Registrator`."""
         from fsi2p.engine import checkpoint as ckpt
         from fsi2p.engine.checkpoint import find_weights
         from fsi2p.engine.evaluate import resolve_device
-        from fsi2p.engine.train import default_model_builder
+        from fsi2p.engine.sources import default_model_builder
 
-        weights = find_weights(default_checkpoint() if path is None else path)
+        weights = find_weights(default_checkpoint("register") if path is None else path)
         dev = resolve_device(device)
         state, cfg = ckpt.load_weights(weights, device="cpu")
         try:
@@ -351,41 +364,33 @@ class Registrator:
         pnp: "poselib" | "opencv" | "usac".
         seed: PnP RANSAC seed and the cloud subsampling seed; same inputs + seed give the same result.
         """
-        from fsi2p.engine.train import seeded
-        from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, \
-            solve_correspondences
-        from fsi2p.engine.train import derive_seed
+        import dataclasses
+
+        from fsi2p.engine.inference import infer
+        from fsi2p.engine.seeding import derive_seed, seeded
 
         if pnp not in PNP_BACKENDS:
             raise FsI2PError(f"unknown PnP backend {pnp!r}; choose one of {', '.join(PNP_BACKENDS)}")
+        seed = check_seed(seed)
         start = time.perf_counter()
         batch, info = self.prepare(image, cloud, K, depth, seed=seed)
         t_pre = time.perf_counter() - start
-        with seeded(derive_seed(int(seed), 0xA91), self.device):  # a sampling model stays a function of the seed
-            outputs, t_model = run_model(self.model, batch, (*CORRESPONDENCE_OUTPUTS, "corr_point_indices"))
-        corr = select_correspondences(outputs, None, cloud=batch.points[0])
-        if "corr_point_indices" in outputs:
-            rows = info["keep"][np.asarray(outputs["corr_point_indices"], dtype=np.int64).reshape(-1)]
-        else:
-            rows = np.full(len(corr), -1, dtype=np.int64)
-        n_top = self.cfg.eval.num_correspondences
-        if n_top is not None:  # top-N by score, stable, exactly as select_correspondences orders them
-            order = np.argsort(-corr.scores, kind="stable")[: int(n_top)]
-            corr = Correspondences(corr.pixels[order], corr.points[order], corr.scores[order])
-            rows = rows[order]
-        e = self.cfg.eval
-        reg = solve_correspondences(corr, info["K_model"], pnp_backend=pnp, iterations=e.pnp_iterations,
-                                    reprojection_error=scaled_radius(e.reprojection_error, batch.pixel_scale),
-                                    confidence=e.confidence, seed=seed)
+        settings = dataclasses.replace(self.cfg.eval, pnp_backend=pnp)
+        with seeded(derive_seed(seed, 0xA91), self.device):  # a sampling model stays a function of the seed
+            out = infer(self.model, batch, settings, seed=seed)
+        corr, reg = out.corr, out.registration
+        rows = np.where(out.rows >= 0, info["keep"][np.maximum(out.rows, 0)], -1)
         pixels = map_pixels_back(corr.pixels, info["model_size"], info["input_size"])
-        timings = {"preprocess": t_pre, "model": t_model, "pnp": float(reg.timings.get("pnp", math.nan)),
+        timings = {"preprocess": t_pre, "model": reg.timings["model"], "pnp": float(reg.timings.get("pnp", math.nan)),
                    "total": time.perf_counter() - start}
         return RegistrationResult(
             transform=np.asarray(reg.transform, dtype=np.float64), inliers=np.asarray(reg.inliers, dtype=bool),
             correspondences=Correspondences(pixels=pixels, points=corr.points, scores=corr.scores),
-            score=float(reg.num_inliers / len(corr)) if len(corr) else 0.0, num_inliers=reg.num_inliers,
-            success=bool(reg.success), timings=timings, point_indices=rows, image_size=info["input_size"],
-            model_image_size=tuple(info["model_size"]), num_points=len(info["keep"]), warnings=info["warnings"])
+            score=out.decision.inlier_ratio, num_inliers=reg.num_inliers, success=bool(reg.success),
+            registered=out.decision.registered, reason=out.decision.reason,
+            match_score=out.decision.match_score, timings=timings, point_indices=rows,
+            image_size=info["input_size"], model_image_size=tuple(info["model_size"]), num_points=len(info["keep"]),
+            warnings=info["warnings"])
 
     register = __call__
 
@@ -416,179 +421,18 @@ def _unpack(pair: Any) -> tuple[Any, Any, Any, Any]:
                      f"got {type(pair).__name__}")
 
 
-def default_checkpoint() -> Path:
-    """The shipped demo checkpoint, or FsI2PError when this install has none."""
-    if DEMO_CHECKPOINT.is_file():
-        return DEMO_CHECKPOINT
-    raise FsI2PError(f"no checkpoint given and no shipped checkpoint found ({DEMO_CHECKPOINT}); "
-                     f"pass --checkpoint PATH")
+def default_checkpoint(purpose: str = "demo") -> Path:
+    """The shipped checkpoint for ``purpose``: "register" (real frames: the desk model) or "demo" (the synthetic
+    seen-rooms model); FsI2PError when this install has none."""
+    path = REGISTER_CHECKPOINT if purpose == "register" else DEMO_CHECKPOINT
+    if path.is_file():
+        return path
+    raise FsI2PError(f"no checkpoint given and no shipped checkpoint found ({path}); pass --checkpoint PATH")
 
 
 # --------------------------------------------------------------------------------------------------------------------
 # Figures and output folder
 
 
-def projected_points(points: np.ndarray, T: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(M, 3) cloud points -> (M, 2) (u, v) through T (cloud -> camera) and K; NaN for points behind the camera."""
-    from fsi2p.geometry.camera import project
-
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    cam = pts @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
-    uv = project(cam, K)
-    uv[cam[:, 2] <= 1e-6] = np.nan
-    return uv
-
-
-def figures(image: np.ndarray, cloud: np.ndarray, K: np.ndarray, result: RegistrationResult,
-            T_gt: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """{"matches.png": ..., "overlay.png": ...} (H, W, 3) uint8 RGB at the input image's size."""
-    from fsi2p.viz import draw_matches, draw_overlay
-
-    img = check_image(image)
-    proj = None if T_gt is None else projected_points(result.points, T_gt, K)
-    return {"matches.png": draw_matches(img, result.pixels, proj, result.inliers),
-            "overlay.png": draw_overlay(img, cloud, result.transform, K, label="est. pose")}
-
-
-def _nearest_existing(path: Path) -> Path:
-    p = path
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return p
-
-
-def check_output_folder(out: Path) -> None:
-    """FsI2PError unless ``out`` can be created (or replaced) by this user; nothing is created."""
-    if out.exists() and not out.is_dir():
-        raise FsI2PError(f"--out {out}: exists and is not a folder")
-    base = _nearest_existing(out.parent)
-    if not base.is_dir():
-        raise FsI2PError(f"--out {out}: {base} is not a folder")
-    if not os.access(base, os.W_OK | os.X_OK) or (out.is_dir() and not os.access(out, os.W_OK | os.X_OK)):
-        raise FsI2PError(f"--out {out}: {out if out.is_dir() else base} is not writable")
-
-
-def write_outputs(out: Path, files: dict[str, bytes]) -> None:
-    """Write ``files`` (name -> bytes) into ``out`` all at once: a hidden folder beside it, renamed at the end.
-
-    An existing ``out`` keeps its other files; ours are replaced one rename each. On any error nothing new stays.
-    """
-    created: list[Path] = []  # parent folders this call makes, deepest first
-    p = out.parent
-    while not p.exists():
-        created.append(p)
-        p = p.parent
-    staging = out.parent / f".{out.name}.register-tmp-{os.getpid()}"
-    done = False
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir()
-        for name, data in files.items():
-            (staging / name).write_bytes(data)
-        if out.is_dir():
-            for name in files:
-                os.replace(staging / name, out / name)
-        else:
-            os.replace(staging, out)
-        done = True
-    except OSError as exc:
-        raise FsI2PError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-        if not done and created:
-            shutil.rmtree(created[-1], ignore_errors=True)
-
-
-def json_text(obj: Any) -> str:
-    """Indented JSON with every innermost list of numbers / booleans on one line (matrix rows, pixel pairs)."""
-    import re
-
-    text = json.dumps(obj, indent=1)
-    flat = re.compile(r"\[\s+((?:-?[0-9.eE+-]+|true|false|null|NaN|-?Infinity)(?:,\s+(?:-?[0-9.eE+-]+|true|false|null"
-                      r"|NaN|-?Infinity))*)\s+\]")
-    return flat.sub(lambda m: "[" + re.sub(r",\s+", ", ", m.group(1)) + "]", text) + "\n"
-
-
-def _png(rgb: np.ndarray) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise FsI2PError("could not encode a PNG figure")
-    return buf.tobytes()
-
-
 # --------------------------------------------------------------------------------------------------------------------
 # CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--image", required=True, help="colour or grey image (PNG / JPG)")
-    parser.add_argument("--cloud", required=True, help="point cloud in metres: .ply, .pcd, .npy, .xyz, .txt, .csv")
-    parser.add_argument("--intrinsics", required=True,
-                        help="3x3 K of the image: text (9 numbers) or JSON with fx, fy, cx, cy (or K)")
-    parser.add_argument("--depth", default=None, help="optional depth PNG aligned with the image (16-bit)")
-    parser.add_argument("--depth-scale", type=float, default=1000.0,
-                        help="depth PNG units per metre (default 1000: millimetres)")
-    parser.add_argument("--checkpoint", default=None,
-                        help="model.safetensors, checkpoint folder or run folder (default: the shipped demo model)")
-    parser.add_argument("--pnp", choices=PNP_BACKENDS, default="poselib", help="PnP-RANSAC backend")
-    parser.add_argument("--gt-pose", default=None, help="4x4 cloud -> camera ground truth: also print RRE / RTE")
-    parser.add_argument("--out", default="out/register", help="output folder (default out/register)")
-    parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
-    parser.add_argument("--seed", type=int, default=0, help="RANSAC / subsampling seed")
-
-
-def run(args: argparse.Namespace) -> int:
-    from fsi2p.data.clouds import read_cloud
-    from fsi2p.data.io import read_depth, read_image, read_intrinsics, read_pose
-    from fsi2p.geometry import metrics as M
-
-    out = Path(os.path.abspath(args.out))
-    check_output_folder(out)
-    if not (args.depth_scale > 0 and math.isfinite(args.depth_scale)):
-        raise FsI2PError(f"--depth-scale must be > 0, got {args.depth_scale}")
-    checkpoint = args.checkpoint if args.checkpoint is not None else default_checkpoint()
-    image = read_image(args.image)
-    K = read_intrinsics(args.intrinsics)
-    cloud = read_cloud(args.cloud)
-    if len(cloud) < MIN_POINTS:  # the API says the same without the file name
-        raise FsI2PError(f"{args.cloud}: {len(cloud)} points; registration needs at least {MIN_POINTS}")
-    depth = None
-    if args.depth is not None:
-        depth = read_depth(args.depth, depth_scale=args.depth_scale)
-        depth = check_depth(depth, image.shape[:2], name=str(args.depth))
-    T_gt = read_pose(args.gt_pose) if args.gt_pose is not None else None
-
-    reg = Registrator.from_checkpoint(checkpoint, device=args.device)
-    result = reg(image, cloud, K, depth, pnp=args.pnp, seed=args.seed)
-    payload = result.to_dict()
-    payload.update(inputs={"image": str(args.image), "cloud": str(args.cloud), "intrinsics": str(args.intrinsics),
-                           "depth": args.depth, "depth_scale": args.depth_scale, "gt_pose": args.gt_pose},
-                   K=K.tolist(), checkpoint=str(checkpoint), config=reg.cfg.name, device=str(reg.device),
-                   pnp=args.pnp, seed=args.seed)
-    lines = ["pose (cloud -> camera, p_cam = R p + t):"]
-    lines += ["  " + " ".join(f"{x: .6f}" for x in row) for row in result.transform]
-    n = len(result.inliers)
-    lines.append(f"inliers: {result.num_inliers} / {n} correspondences, confidence score {result.score:.3f}"
-                 + ("" if result.success else " (PnP found no pose)"))
-    t = result.timings
-    lines.append(f"timings: preprocess {t['preprocess']:.3f} s, model {t['model']:.3f} s, pnp {t['pnp']:.3f} s, "
-                 f"total {t['total']:.3f} s ({reg.device})")
-    if T_gt is not None:
-        rre = M.relative_rotation_error(result.transform[:3, :3], T_gt[:3, :3])
-        rte = M.relative_translation_error(result.transform[:3, 3], T_gt[:3, 3])
-        payload["gt"] = {"transform": T_gt.tolist(), "rre_deg": rre, "rte_m": rte}
-        lines.append(f"vs --gt-pose: RRE {rre:.3f} deg, RTE {rte:.4f} m")
-    figs = figures(image, cloud, K, result, T_gt)
-    pose_text = "\n".join(" ".join(f"{x:.9g}" for x in row) for row in result.transform) + "\n"
-    files = {"pose.txt": pose_text.encode(), "result.json": json_text(payload).encode()}
-    files.update({name: _png(rgb) for name, rgb in figs.items()})
-    write_outputs(out, files)
-    print("\n".join(lines))
-    print(f"wrote {', '.join(OUTPUT_FILES)} to {out}")
-    if not result.success:
-        _warn(f"registration failed: {n} correspondences, PnP found no pose (exit code 1)")
-        return 1
-    return 0

@@ -11,6 +11,8 @@ visible depths.
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 
@@ -178,3 +180,22 @@ def panel(images: list[np.ndarray], gap: int = 4) -> np.ndarray:
             parts.append(np.full((h, gap, 3), 255, np.uint8))
         parts.append(_canvas(im, 0.0))
     return np.concatenate(parts, axis=1)
+
+
+def projected_points(points: np.ndarray, T: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(M, 3) cloud points -> (M, 2) (u, v) through T (cloud -> camera) and K; NaN for points behind the camera."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    cam = pts @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    uv = project(cam, K)
+    uv[cam[:, 2] <= 1e-6] = np.nan
+    return uv
+
+
+def figures(image: np.ndarray, cloud: np.ndarray, K: np.ndarray, result: Any,
+            T_gt: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """{"matches.png": ..., "overlay.png": ...} (H, W, 3) uint8 RGB at the size of ``image`` (H, W, 3) uint8, for a
+    registration ``result`` (:class:`fsi2p.api.RegistrationResult`: pixels, points, inliers, transform)."""
+    img = np.asarray(image)
+    proj = None if T_gt is None else projected_points(result.points, T_gt, K)
+    return {"matches.png": draw_matches(img, result.pixels, proj, result.inliers),
+            "overlay.png": draw_overlay(img, cloud, result.transform, K, label="est. pose")}

@@ -267,9 +267,11 @@ def test_cli_writes_pose_json_and_pngs(tmp_path, checkpoint, pair, capsys):
     for name in ("matches.png", "overlay.png"):
         img = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED)
         assert img is not None and img.shape == (192, 256, 3) and img.dtype == np.uint8
-    # a second run into the same folder replaces our files and keeps the user's
+    # a second run into the same folder is refused without --overwrite; with it, it replaces our files only
     (out / "notes.txt").write_text("mine")
-    assert cli.main(argv[:-4] + ["--device", "cpu", "--pnp", "poselib"]) == 0
+    assert cli.main(argv[:-4] + ["--device", "cpu", "--pnp", "poselib"]) == 2
+    assert "not empty" in capsys.readouterr().err and json.loads((out / "result.json").read_text())["pnp"] == "opencv"
+    assert cli.main(argv[:-4] + ["--device", "cpu", "--pnp", "poselib", "--overwrite"]) == 0
     assert (out / "notes.txt").read_text() == "mine"
     assert json.loads((out / "result.json").read_text())["pnp"] == "poselib"
 

@@ -134,7 +134,7 @@ def _no_checkpoint(tmp: Path, base: dict) -> dict:
     # an install without the shipped checkpoint (the case builders run inside the test, so patching here holds
     # for this test's CLI call only; monkeypatch is not available to builders)
     patch = pytest.MonkeyPatch()
-    patch.setattr(api, "DEMO_CHECKPOINT", tmp / "not-installed" / "demo.safetensors")
+    patch.setattr(api, "REGISTER_CHECKPOINT", tmp / "not-installed" / "tum-desk.safetensors")
     _PATCHES.append(patch)
     return {"--checkpoint": None}
 
@@ -298,6 +298,6 @@ def test_grey_image_for_an_rgb_model_and_colour_image_for_a_grey_model(base, tmp
     for image, ckpt in ((tmp_path / "grey.png", rgb_ckpt), (tmp_path / "colour.png", base["ckpt"])):
         out = tmp_path / f"out-{image.stem}"
         code, stdout, stderr = run_cli(argv_for(base, out, {"--image": image, "--checkpoint": ckpt}), capsys)
-        assert code in (0, 1), stderr  # 1 = ran, but the random-weight model gave PnP no pose
+        assert code in (0, 3), stderr  # 3 = ran, but the random-weight model's pose is not registered
         assert "error" not in stderr and "inliers:" in stdout
         assert (out / "result.json").is_file()

@@ -16,8 +16,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fsi2p.engine.evaluate import (MMD_BANDWIDTHS, _after_forward, coarse_feature_mmd, depth_statistics,
-                                   subsample_rows, valid_coarse_features)
+from fsi2p.engine.diagnostics import (MMD_BANDWIDTHS, after_forward, coarse_feature_mmd, depth_statistics,
+                                      subsample_rows, valid_coarse_features)
 from fsi2p.engine.inference import run_model
 from fsi2p.models.analysis import depth_distribution, mmd
 from test_evaluate import StandIn, run_eval, toy  # noqa: F401 - toy is the shared dataset fixture
@@ -58,7 +58,7 @@ class ReportStandIn(StandIn):
 
 def eval_with(toy, out, model: ReportStandIn, *extra: str) -> tuple[dict, str]:  # noqa: F811
     argv = ["--checkpoint", str(toy["run"]), "--data", str(toy["data"]), "--out", str(out), *extra]
-    from fsi2p.engine.evaluate import main
+    from fsi2p.cli.eval import main
 
     assert main(argv, model_builder=lambda cfg: model) == 0
     return json.loads((out / "metrics.json").read_text()), (out / "metrics.md").read_text()
@@ -185,7 +185,7 @@ def test_real_fsi2p_model_outputs() -> None:
     torch.manual_seed(0)
     model = build_model(toy_named_config("fsi2p-7scenes")).eval()
     batch = toy_batch()
-    outputs, _ = run_model(model, batch, ("level_depths",), post=functools.partial(_after_forward, model, 3))
+    outputs, _ = run_model(model, batch, ("level_depths",), post=functools.partial(after_forward, model, 3))
     assert outputs["level_depths"].shape == (3,) and outputs["level_depths"].dtype == np.int64
     with torch.no_grad():
         raw = model(batch)

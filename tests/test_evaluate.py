@@ -20,9 +20,10 @@ from fsi2p.config import apply_overrides, load_config
 from fsi2p.data.collate import CollateConfig, Collator
 from fsi2p.data.dataset import PairDataset
 from fsi2p.engine import checkpoint as ckpt
-from fsi2p.engine.evaluate import (camera_points_at, camera_points_at_ref, coarse_precision, main,
-                                   median_valid_depth)
-from fsi2p.engine.inference import register_batch, select_correspondences, solve_correspondences
+from fsi2p.cli.eval import main
+from fsi2p.engine.diagnostics import camera_points_at, camera_points_at_ref, coarse_precision, median_valid_depth
+from fsi2p.config import EvalConfig
+from fsi2p.engine.inference import infer, select_correspondences, solve_correspondences
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.metrics import rmse_from_moments
 from fsi2p.geometry.pnp import PNP_BACKENDS
@@ -231,17 +232,19 @@ def test_find_weights_accepts_file_folder_and_run(toy) -> None:
         find_weights(toy["data"])
 
 
-def test_register_batch_exact_correspondences(toy) -> None:
+def test_infer_exact_correspondences(toy) -> None:
     ds = PairDataset(toy["data"], "test", max_points=MAX_POINTS)
     pair = ds[3]
     batch = Collator(CollateConfig(neighbor_limits=LIMITS))([pair])
-    corr, reg = register_batch(StandIn("exact"), batch)
+    out = infer(StandIn("exact"), batch, EvalConfig())
+    corr, reg = out.corr, out.registration
     assert len(corr) == len(pair.corr_indices) and reg.success and reg.num_inliers == len(corr)
     R_err = np.degrees(np.arccos(np.clip((np.trace(reg.transform[:3, :3].T @ pair.transform[:3, :3]) - 1) / 2, -1, 1)))
     assert R_err < 0.05 and np.linalg.norm(reg.transform[:3, 3] - pair.transform[:3, 3]) < 1e-3
     assert set(reg.timings) == {"model", "pnp", "total"} and reg.timings["total"] >= reg.timings["pnp"]
     # top-k of "mixed": the GT matches outscore the outliers put before them
-    corr_k, reg_k = register_batch(StandIn("mixed"), batch, num_correspondences=100, pnp_backend="poselib")
+    out_k = infer(StandIn("mixed"), batch, EvalConfig(num_correspondences=100, pnp_backend="poselib"))
+    corr_k, reg_k = out_k.corr, out_k.registration
     assert len(corr_k) == 100 and np.all(corr_k.scores == 1.0) and reg_k.num_inliers >= 95
 
 
@@ -406,7 +409,7 @@ def test_matching_overrides_reach_the_model_and_nothing_else_does(toy, tmp_path)
 def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, monkeypatch) -> None:
     """A failed RANSAC returns the identity; pairs whose cloud is in that camera's own frame (GT = identity) must
     still count as failures, or a model that matches nothing would score RR > 0."""
-    from fsi2p.engine import evaluate as ev
+    from fsi2p.engine import inference as ev
     from fsi2p.records import Registration
 
     def failed(corr, K, **kwargs):
@@ -420,7 +423,7 @@ def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, m
 def test_ransac_threshold_is_scaled_to_the_image_width(toy, tmp_path, monkeypatch) -> None:
     """eval.reprojection_error (8 px) is given at data.pixel_reference_width: at 640 px the 64-px toy images get
     0.8 px, floored at 1.5 px; without a reference width (the toy checkpoint) it is used as given."""
-    from fsi2p.engine import evaluate as ev
+    from fsi2p.engine import inference as ev
     from fsi2p.geometry.camera import MIN_RADIUS_PX
 
     seen = []

@@ -16,7 +16,10 @@ from fsi2p.config import apply_overrides, load_config
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine import feature_cache as fc
 from fsi2p.engine.logging import read_metrics
-from fsi2p.engine.train import _default_collate, _default_dataset, main, seed_everything, train
+from fsi2p.cli.train import main
+from fsi2p.engine.seeding import seed_everything
+from fsi2p.engine.sources import default_collate, default_dataset
+from fsi2p.engine.trainer import train
 from fsi2p.models.model import BACKBONE_FEATURE_KEYS, build_model
 
 TOY = ["model.backbone.image_base_channels=16", "model.backbone.image_out_channels=32",
@@ -49,9 +52,9 @@ def config(data: Path, cache: Path | None, *extra: str):
 
 
 def cached_split(cfg, model, split: str = "train", draws: int = 1) -> fc.CachedPairs:
-    collate = _default_collate(cfg, split)
+    collate = default_collate(cfg, split)
     cache = fc.FeatureCache(cfg.train.feature_cache, model, fc.collate_settings(collate))
-    return fc.CachedPairs(_default_dataset(cfg, split), collate, cache, draws)
+    return fc.CachedPairs(default_dataset(cfg, split), collate, cache, draws)
 
 
 def test_stored_features_equal_the_backbones_to_fp16(data, tmp_path):

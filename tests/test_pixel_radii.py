@@ -11,7 +11,7 @@ import torch
 from fsi2p.config import load_config
 from fsi2p.data import dataset as dataset_module
 from fsi2p.data.collate import CollateConfig, calibrate_neighbor_limits, collate
-from fsi2p.engine.train import learning_rate
+from fsi2p.engine.schedule import learning_rate
 from fsi2p.geometry.camera import MIN_RADIUS_PX, pixel_scale, scaled_radius
 from fsi2p.models import losses as losses_module
 from fsi2p.models import model as model_module

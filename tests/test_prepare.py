@@ -19,7 +19,8 @@ from fsi2p import cli
 from fsi2p.data import fusion
 from fsi2p.data.check import check, depth_residuals, projection_depth_error, rotation_error_deg
 from fsi2p.data.io import load_metadata, read_depth
-from fsi2p.data.prepare import auto_rgbd_splits, parse_splits, prepare
+from fsi2p.data.prepare import prepare
+from fsi2p.data.raw import auto_rgbd_splits, parse_splits
 from fsi2p.geometry.se3 import inverse, make_transform, rodrigues
 
 H, W = 60, 80

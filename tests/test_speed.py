@@ -10,7 +10,7 @@ import pytest
 import torch
 from toy import toy_batch, toy_model_config, toy_named_config
 
-from fsi2p.engine.train import _fp32, autocast
+from fsi2p.engine.precision import autocast, fp32
 from fsi2p.errors import FsI2PError
 from fsi2p.models.model import BatchGeometry, build_model
 
@@ -94,7 +94,7 @@ def test_bf16_autocast_on_cpu_gives_finite_close_losses(variant):
     with autocast("bf16", torch.device("cpu")):
         out = model(batch)
     assert out["img_feats_f"].dtype == torch.bfloat16 or out["similarity"].dtype == torch.bfloat16  # it did run in bf16
-    losses = model.compute_loss(batch, _fp32(out))
+    losses = model.compute_loss(batch, fp32(out))
     losses["loss"].backward()
     assert losses["loss"].dtype == torch.float32
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
@@ -107,7 +107,7 @@ def test_bf16_autocast_on_cpu_gives_finite_close_losses(variant):
 
 def test_bf16_on_a_cpu_without_native_bf16_warns(monkeypatch, capsys):
     """Emulated bf16 is an order of magnitude slower: say so, once, instead of silently slowing a run."""
-    from fsi2p.engine import train as train_mod
+    from fsi2p.engine import precision as train_mod
 
     monkeypatch.setattr(train_mod, "cpu_has_native_bf16", lambda: False)
     train_mod._warn_once.cache_clear()

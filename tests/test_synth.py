@@ -10,7 +10,8 @@ import pytest
 
 from fsi2p.cli import main
 from fsi2p.data import synth as S
-from fsi2p.data import synth_textures as tx
+from fsi2p.data.synth import benchmark as B
+from fsi2p.data.synth import textures as tx
 from fsi2p.data.io import read_depth, read_image, read_intrinsics, read_pose
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import back_project, project, scale_intrinsics
@@ -320,7 +321,7 @@ def test_deterministic_for_a_seed(tmp_path):
 
 def test_output_is_atomic(tmp_path, monkeypatch):
     calls = {"n": 0}
-    real = S._render_job
+    real = B._render_job
 
     def flaky(job):
         calls["n"] += 1
@@ -328,12 +329,12 @@ def test_output_is_atomic(tmp_path, monkeypatch):
             raise RuntimeError("disk full")
         real(job)
 
-    monkeypatch.setattr(S, "_render_job", flaky)
+    monkeypatch.setattr(B, "_render_job", flaky)
     with pytest.raises(RuntimeError):
         S.generate(tmp_path / "out", scenes=1, frames=6, height=30, width=40, progress=False)
     assert list(tmp_path.iterdir()) == []  # neither OUT nor the temporary folder
     (tmp_path / "empty").mkdir()
-    monkeypatch.setattr(S, "_render_job", real)
+    monkeypatch.setattr(B, "_render_job", real)
     S.generate(tmp_path / "empty", scenes=1, frames=2, height=30, width=40, progress=False)  # empty OUT is fine
     assert (tmp_path / "empty/synth.json").is_file()
 
@@ -342,7 +343,7 @@ def test_benchmark_preset_splits(tmp_path, monkeypatch, capsys):
     # the real preset renders minutes; here the same code path at a toy size
     small = dict(S.BENCHMARK, scenes=4, frames_per_sequence=3, height=24, width=32, train_scenes=[0, 1],
                  val_scenes=[2], test_scenes=[3])
-    monkeypatch.setattr(S, "BENCHMARK", small)
+    monkeypatch.setattr(B, "BENCHMARK", small)
     assert main(["synth", "--out", str(tmp_path / "bench"), "--preset", "benchmark"]) == 0
     out = tmp_path / "bench"
     desc = json.loads((out / "benchmark.json").read_text())
@@ -364,7 +365,7 @@ def test_seen_rooms_preset_holds_out_sequences_of_shared_rooms(tmp_path, monkeyp
     from fsi2p.data.prepare import prepare
 
     small = dict(S.SEEN_ROOMS, scenes=2, frames_per_sequence=8, height=48, width=64)
-    monkeypatch.setattr(S, "SEEN_ROOMS", small)
+    monkeypatch.setattr(B, "SEEN_ROOMS", small)
     assert main(["synth", "--out", str(tmp_path / "seen"), "--preset", "seen-rooms"]) == 0
     out = tmp_path / "seen"
     desc = json.loads((out / "seen-rooms.json").read_text())
@@ -396,7 +397,7 @@ def test_seen_rooms_preset_holds_out_sequences_of_shared_rooms(tmp_path, monkeyp
 def test_extra_train_sequences_keep_the_preset_test_and_val_sequences(tmp_path, monkeypatch):
     # more training views of the same rooms: sequences 6, 7 go to TrainSplit.txt, sequences 1-5 are unchanged
     small = dict(S.SEEN_ROOMS, scenes=1, frames_per_sequence=3, height=24, width=32)
-    monkeypatch.setattr(S, "SEEN_ROOMS", small)
+    monkeypatch.setattr(B, "SEEN_ROOMS", small)
     assert main(["synth", "--out", str(tmp_path / "plain"), "--preset", "seen-rooms"]) == 0
     assert main(["synth", "--out", str(tmp_path / "more"), "--preset", "seen-rooms",
                  "--extra-train-sequences", "2"]) == 0
@@ -417,7 +418,7 @@ def test_extra_train_rooms_keep_the_preset_rooms_and_its_val_and_test_rooms(tmp_
     # more rooms to generalise from: rooms 3, 4 go to training, rooms 0-2 (train, val, test) are unchanged
     small = dict(S.BENCHMARK, scenes=3, frames_per_sequence=2, height=24, width=32, train_scenes=[0],
                  val_scenes=[1], test_scenes=[2])
-    monkeypatch.setattr(S, "BENCHMARK", small)
+    monkeypatch.setattr(B, "BENCHMARK", small)
     assert main(["synth", "--out", str(tmp_path / "plain"), "--preset", "benchmark"]) == 0
     assert main(["synth", "--out", str(tmp_path / "more"), "--preset", "benchmark", "--extra-train-rooms", "2"]) == 0
     plain, more = tmp_path / "plain", tmp_path / "more"

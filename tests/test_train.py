@@ -24,8 +24,11 @@ from torch import nn
 from fsi2p.config import Config, apply_overrides
 from fsi2p.engine import checkpoint as ckpt
 from fsi2p.engine.logging import read_metrics
-from fsi2p.engine.train import (DataSource, ResumableSampler, SeededDataset, fork_run, main, seed_everything,
-                                train)
+from fsi2p.cli.train import main
+from fsi2p.engine.resume import fork_run
+from fsi2p.engine.seeding import seed_everything
+from fsi2p.engine.sources import DataSource, ResumableSampler, SeededDataset
+from fsi2p.engine.trainer import train
 from fsi2p.errors import FsI2PError
 from fsi2p.records import Batch
 
@@ -249,7 +252,7 @@ def test_lr_multipliers_scale_their_parameters_steps_and_resume_exactly(tmp_path
 def test_max_minutes_stops_on_the_clock_and_resume_continues_exactly(tmp_path, monkeypatch):
     """train.max_minutes: with a clock that advances one minute per reading, a 2.5-minute budget stops after step
     3 (mid-epoch), saves last with its data position, and --resume without a budget ends where a straight run does."""
-    import fsi2p.engine.train as train_module
+    import fsi2p.engine.trainer as train_module
 
     minutes = iter(range(10_000))
     monkeypatch.setattr(train_module, "_now", lambda: 60.0 * next(minutes))
@@ -690,7 +693,7 @@ def test_weight_average_copies_the_policys_reward_baseline():
 def test_validation_of_live_and_average_in_one_pass_equals_two_separate_passes(tmp_path):
     """The trainer loads each validation batch once for both weight sets; with a loss that draws random numbers the
     values still equal a pass of each set alone (own RNG stream per set), so live values do not depend on the EMA."""
-    from fsi2p.engine.train import Trainer
+    from fsi2p.engine.trainer import Trainer
 
     t = Trainer(toy_config(**{"train.ema_decay": 0.5, "train.max_iterations": 3}), tmp_path / "run",
                 data=toy_source(), model_builder=tiny_model)

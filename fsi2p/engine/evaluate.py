@@ -10,7 +10,7 @@ model.patches.stride=N ...]``
   and ``model.patches.stride``, and never the point pyramid (``data.neighbor_limits``, ``num_stages``,
   ``voxel_size``, ``radius_factor``): the neighbour limits are the checkpoint's own, never recalibrated.
 - Data: the split as the config says, without augmentation, with ``data.test_max_points`` and the overlap filter,
-  built by the trainer's :class:`fsi2p.engine.train.DataSource` (the same dataset/collate code as validation).
+  built by the trainer's :class:`fsi2p.engine.sources.DataSource` (the same dataset/collate code as validation).
 - Per pair: one forward pass, then PnP ``--repeats`` times with seeds S .. S+N-1 (RANSAC is random; the reference's
   README warns about it; with OpenCV a seed picks the order of the matches, see
   :func:`fsi2p.engine.inference.solve_correspondences`). The data and model RNGs depend on the config's seed only,
@@ -38,7 +38,6 @@ Same inputs and seed give the same metrics.json apart from ``summary.timings``.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import functools
 import json
@@ -59,16 +58,18 @@ from torch.utils.data import DataLoader, Subset
 
 from fsi2p.config import Config, apply_overrides, is_inference_key
 from fsi2p.engine import checkpoint as ckpt
-from fsi2p.engine.inference import CORRESPONDENCE_OUTPUTS, run_model, select_correspondences, solve_correspondences
-from fsi2p.engine.train import (DataSource, SeededDataset, _accept_overrides_anywhere, default_data_source,
-                                default_model_builder, derive_seed, seeded, worker_init_fn)
+from fsi2p.engine.diagnostics import (GT_COARSE_OUTPUTS, MMD_OUTPUT, after_forward, camera_points_at,
+                                     coarse_precision, decision_markdown, decision_statistics,
+                                     depth_markdown, depth_statistics, fmt, median_valid_depth,
+                                     mmd_markdown, mmd_statistics, pir_statistics)
+from fsi2p.engine.inference import Decision, decide, match, solve
+from fsi2p.engine.seeding import derive_seed, seeded, worker_init_fn
+from fsi2p.engine.sources import DataSource, SeededDataset, default_data_source, default_model_builder
 from fsi2p.errors import FsI2PError
 from fsi2p.atomic import replace_folder
 from fsi2p.geometry import metrics as M
-from fsi2p.geometry.camera import scaled_radius
 from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.geometry.report import default_settings, write_report
-from fsi2p.models.analysis import DepthDistribution, depth_distribution, mmd
 from fsi2p.records import Correspondences, Registration
 
 OVERRIDABLE = "eval.*, data.*, model.matching.* and model.patches.stride"
@@ -76,13 +77,6 @@ OVERRIDABLE = "eval.*, data.*, model.matching.* and model.patches.stride"
 FROZEN_KEYS = ("data.neighbor_limits", "data.num_stages", "data.voxel_size", "data.radius_factor")
 PAIRS_DIR = "pairs"
 KEPT_OUTPUTS = ("coarse_img_idx", "coarse_pcd_idx", "level_depths")  # also stored in the per-pair npz
-GT_COARSE_OUTPUTS = ("gt_coarse_img_idx", "gt_coarse_pcd_idx")  # optional: enables the coarse PIR
-MMD_OUTPUT = "coarse_mmd"  # added by the post-forward hook: the pair's image/point coarse-feature MMD
-# The features are L2-normalised (distances in [0, 2]), so one fixed bandwidth set suits every model and keeps the
-# numbers comparable across pairs and models (the median heuristic of analysis.mmd would change the kernel per pair).
-MMD_KERNEL = "rbf"
-MMD_BANDWIDTHS = (0.5, 1.0, 2.0)
-MMD_MAX_SAMPLES = 512  # per side and pair: 512 x 512 kernel matrices keep the MMD cheap next to the forward pass
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -175,145 +169,6 @@ class _KeepGroundTruth:
 # Per-pair metrics
 
 
-def camera_points_at(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,
-                     depth_limit: float | None = None) -> np.ndarray:
-    """Back-projected 3D camera points of (M, 2) (u, v) pixels, from (H, W) depth in metres: (M, 3) float64.
-
-    Each pixel is rounded to the nearest integer pixel and that pixel's point is returned (as the reference indexes
-    its back-projected depth map). Pixels outside the image, without depth (0 / non-finite) or beyond
-    ``depth_limit`` give (0, 0, 0), which :func:`fsi2p.geometry.metrics.inlier_ratio` counts as outliers.
-    """
-    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-    depth = np.asarray(depth, dtype=np.float64)
-    h, w = depth.shape
-    out = np.zeros((pixels.shape[0], 3), dtype=np.float64)
-    finite = np.isfinite(pixels).all(axis=1)
-    uv = np.zeros((pixels.shape[0], 2), dtype=np.int64)
-    uv[finite] = np.floor(pixels[finite] + 0.5).astype(np.int64)
-    inside = finite & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    z = np.zeros(pixels.shape[0], dtype=np.float64)
-    z[inside] = depth[uv[inside, 1], uv[inside, 0]]
-    valid = inside & np.isfinite(z) & (z > 0)
-    if depth_limit is not None:
-        valid &= z <= depth_limit
-    u, v, zv = uv[valid, 0].astype(np.float64), uv[valid, 1].astype(np.float64), z[valid]
-    out[valid, 0] = (u - K[0, 2]) * zv / K[0, 0]
-    out[valid, 1] = (v - K[1, 2]) * zv / K[1, 1]
-    out[valid, 2] = zv
-    return out
-
-
-def camera_points_at_ref(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,
-                         depth_limit: float | None = None) -> np.ndarray:
-    """Plain per-pixel loop version of :func:`camera_points_at` (tests compare the two)."""
-    out = np.zeros((len(pixels), 3))
-    h, w = depth.shape
-    for i, (u, v) in enumerate(np.asarray(pixels, dtype=np.float64).reshape(-1, 2)):
-        if not (math.isfinite(u) and math.isfinite(v)):
-            continue
-        iu, iv = int(math.floor(u + 0.5)), int(math.floor(v + 0.5))
-        if not (0 <= iu < w and 0 <= iv < h):
-            continue
-        z = float(depth[iv, iu])
-        if not (math.isfinite(z) and z > 0) or (depth_limit is not None and z > depth_limit):
-            continue
-        out[i] = [(iu - K[0, 2]) * z / K[0, 0], (iv - K[1, 2]) * z / K[1, 1], z]
-    return out
-
-
-def median_valid_depth(depth: np.ndarray, depth_limit: float | None = None) -> float:
-    """Median of the valid (finite, > 0, <= depth_limit) depth values in metres; NaN when none (the Mdpt row)."""
-    d = np.asarray(depth, dtype=np.float64).reshape(-1)
-    ok = np.isfinite(d) & (d > 0)
-    if depth_limit is not None:
-        ok &= d <= depth_limit
-    return float(np.median(d[ok])) if ok.any() else math.nan
-
-
-def coarse_precision(outputs: dict[str, Any]) -> float | None:
-    """Coarse PIR = |pred ∩ GT| / |pred| of the patch matches (0 with no prediction), or None when the outputs do
-    not carry the GT (``gt_coarse_img_idx`` / ``gt_coarse_pcd_idx``, pairs with bilateral overlap > 0)."""
-    keys = ("coarse_img_idx", "coarse_pcd_idx", "gt_coarse_img_idx", "gt_coarse_pcd_idx")
-    if any(outputs.get(k) is None for k in keys):
-        return None
-    pred_i, pred_p, gt_i, gt_p = (np.asarray(outputs[k], dtype=np.int64).reshape(-1) for k in keys)
-    if pred_i.size == 0:
-        return 0.0
-    width = int(max(pred_p.max(initial=0), gt_p.max(initial=0))) + 1
-    hit = np.isin(pred_i * width + pred_p, gt_i * width + gt_p)
-    return float(hit.mean())
-
-
-def _ground_truth_patches(model: nn.Module, batch: Any, outputs: dict[str, Any]) -> dict[str, Any]:
-    """GT patch matches (bilateral overlap > 0) from ``model.ground_truth_patches`` for the coarse PIR.
-
-    Not part of the timed forward; about a tenth of a forward pass on CPU at toy size.
-    """
-    if any(k in outputs for k in GT_COARSE_OUTPUTS) or batch.depth is None or batch.transform is None:
-        return {}
-    gt = model.ground_truth_patches(batch, outputs)
-    return {"gt_coarse_img_idx": gt[0], "gt_coarse_pcd_idx": gt[1]}
-
-
-def subsample_rows(x: torch.Tensor, max_rows: int, generator: torch.Generator) -> torch.Tensor:
-    """At most ``max_rows`` rows of (n, d) ``x``, uniformly without replacement (all rows, in order, when n <= max).
-
-    ``generator`` is a CPU generator (the draw does not depend on the device); the rows stay on x's device.
-    """
-    if x.shape[0] <= max_rows:
-        return x
-    idx = torch.randperm(x.shape[0], generator=generator)[:max_rows]
-    return x[idx.to(x.device)]
-
-
-def valid_coarse_features(outputs: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """(valid image patch features (M', d), valid point patch features (N', d)), or None without coarse features.
-
-    Image rows are kept where ``patches.node_masks`` (M,) is true, point rows where ``pcd_node_masks`` (N,) is;
-    a missing mask keeps every row. Accepts tensors (on any device) or arrays.
-    """
-    if outputs.get("img_feats_c") is None or outputs.get("pcd_feats_c") is None:
-        return None
-    img, pcd = torch.as_tensor(outputs["img_feats_c"]), torch.as_tensor(outputs["pcd_feats_c"])
-    img_mask = getattr(outputs.get("patches"), "node_masks", None)
-    pcd_mask = outputs.get("pcd_node_masks")
-    for name, feats, mask in (("patches.node_masks", img, img_mask), ("pcd_node_masks", pcd, pcd_mask)):
-        if mask is not None and tuple(torch.as_tensor(mask).shape) != tuple(feats.shape[:1]):
-            raise ValueError(f"{name} has shape {tuple(torch.as_tensor(mask).shape)}, features {tuple(feats.shape)}")
-    if img_mask is not None:
-        img = img[torch.as_tensor(img_mask, device=img.device).bool()]
-    if pcd_mask is not None:
-        pcd = pcd[torch.as_tensor(pcd_mask, device=pcd.device).bool()]
-    return img, pcd
-
-
-def coarse_feature_mmd(outputs: dict[str, Any], seed: int, *, max_samples: int = MMD_MAX_SAMPLES,
-                       kernel: str = MMD_KERNEL, bandwidths: tuple[float, ...] | None = MMD_BANDWIDTHS
-                       ) -> float | None:
-    """:func:`fsi2p.models.analysis.mmd` between the valid image and point coarse features of one pair.
-
-    Each side is subsampled to at most ``max_samples`` rows with a CPU generator seeded with ``seed`` (image draw
-    first, then point draw). None without coarse features, NaN when a side has no valid patch.
-    """
-    feats = valid_coarse_features(outputs)
-    if feats is None:
-        return None
-    img, pcd = feats
-    if img.shape[0] == 0 or pcd.shape[0] == 0:
-        return math.nan
-    g = torch.Generator()
-    g.manual_seed(int(seed))
-    img, pcd = subsample_rows(img, max_samples, g), subsample_rows(pcd, max_samples, g)
-    return float(mmd(img, pcd, kernel=kernel, bandwidths=bandwidths))
-
-
-def _after_forward(model: nn.Module, mmd_seed: int, batch: Any, outputs: dict[str, Any]) -> dict[str, Any]:
-    """run_model's post hook: GT patches (when the model can give them) and the coarse-feature MMD, on the device."""
-    extra = _ground_truth_patches(model, batch, outputs) if hasattr(model, "ground_truth_patches") else {}
-    extra[MMD_OUTPUT] = coarse_feature_mmd(outputs, mmd_seed)
-    return extra
-
-
 @dataclass
 class PairOutcome:
     """One pair's evaluation: metrics of each PnP repeat (repeat 0 = seed S) and what the npz stores."""
@@ -324,6 +179,7 @@ class PairOutcome:
     index: int
     metrics: list[dict[str, Any]]  # one evaluate_pair dict per repeat
     registrations: list[Registration]
+    decisions: list[Decision]  # the registration decision of each repeat
     corr: Correspondences
     camera_points: np.ndarray
     T_gt: np.ndarray
@@ -351,19 +207,16 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
     eval_points = batch.points[0].detach().cpu().numpy()
 
     # the MMD subsample seed depends on the config's seed and the pair only (like the data and model RNGs)
-    outputs, t_model = run_model(model, batch, (*CORRESPONDENCE_OUTPUTS, *KEPT_OUTPUTS, *GT_COARSE_OUTPUTS),
-                                 post=functools.partial(_after_forward, model, derive_seed(cfg.train.seed, 8, index)))
-    corr = select_correspondences(outputs, e.num_correspondences, cloud=eval_points)
+    corr, _, outputs, t_model = match(model, batch, e, (*KEPT_OUTPUTS, *GT_COARSE_OUTPUTS),
+                                      post=functools.partial(after_forward, model, derive_seed(cfg.train.seed, 8, index)))
     cam = camera_points_at(corr.pixels, depth, K, cfg.data.depth_limit)
     mdpt = median_valid_depth(depth, cfg.data.depth_limit)
     scene = str(batch.meta.get("scene", ""))
-    results, regs = [], []
+    results, regs, decisions = [], [], []
     for r in range(e.repeats):
-        reg = solve_correspondences(corr, K, pnp_backend=e.pnp_backend, iterations=e.pnp_iterations,
-                                    reprojection_error=scaled_radius(e.reprojection_error, batch.pixel_scale),
-                                    confidence=e.confidence,
-                                    seed=e.seed + r)
+        reg = solve(corr, K, e, batch.pixel_scale, seed=e.seed + r)
         regs.append(reg)
+        decisions.append(decide(reg, corr, e))
         # A failed RANSAC returns no pose (the reference would score OpenCV's zero rvec/tvec, i.e. the identity,
         # which is exactly right for a pair whose cloud is expressed in that camera's frame).
         T_est = reg.transform if reg.success else None
@@ -377,7 +230,7 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
     mmd_value = outputs.get(MMD_OUTPUT)
     return PairOutcome(scene=scene, image_id=str(batch.meta.get("image_id", "")),
                        cloud_id=str(batch.meta.get("cloud_id", "")), index=index, metrics=results,
-                       registrations=regs, corr=corr, camera_points=cam, T_gt=T_gt, K=K,
+                       registrations=regs, decisions=decisions, corr=corr, camera_points=cam, T_gt=T_gt, K=K,
                        pir=coarse_precision(outputs), t_model=t_model, arrays=kept,
                        level_depths=None if depths is None else [int(d) for d in np.asarray(depths).reshape(-1)],
                        mmd=None if mmd_value is None else float(mmd_value))
@@ -417,81 +270,11 @@ def repeat_statistics(outcomes: list[PairOutcome], seeds: list[int]) -> dict[str
             "mean": stats(lambda x: x["mean"]), "pair_average": stats(lambda x: x["pair_average"])}
 
 
-def pir_statistics(outcomes: list[PairOutcome], order: list[str]) -> dict[str, Any] | None:
-    """Scene-balanced coarse PIR (per-scene mean over pairs, then mean over scenes); None when not available."""
-    if not outcomes or any(o.pir is None for o in outcomes):
-        return None
-    scenes = {s: float(np.mean([o.pir for o in outcomes if o.scene == s])) for s in order}
-    return {"scenes": scenes, "mean": float(np.mean(list(scenes.values()))),
-            "pair_average": float(np.mean([o.pir for o in outcomes]))}
-
-
-def depth_statistics(outcomes: list[PairOutcome], l_max: int = 0) -> dict[str, Any] | None:
-    """Distribution of the interaction depth chosen per level, pooled over the pairs that report ``level_depths``
-    (the rebuttal's table); None when no pair does (no interaction, e.g. the baseline).
-
-    Columns are depths 0 .. max(l_max, largest depth seen). Returns {"num_pairs", "l_max", "levels": [{"level"
-    (1 = finest), "counts" (l_max + 1,), "percent" (l_max + 1,), "mean"}]}.
-    """
-    records = [o.level_depths for o in outcomes if o.level_depths is not None]
-    if not records:
-        return None
-    width = max(int(l_max), max((max(r, default=0) for r in records), default=0))
-    table = depth_distribution(records, l_max=width)
-    levels = [{"level": k + 1, "counts": table.counts[k].tolist(), "percent": table.percent[k].tolist(),
-               "mean": float(table.mean[k])} for k in range(table.counts.shape[0])]
-    return {"num_pairs": len(records), "l_max": width, "levels": levels}
-
-
-def mmd_statistics(outcomes: list[PairOutcome]) -> dict[str, Any] | None:
-    """Mean / median over pairs of the coarse-feature MMD (pairs with a finite value), with the kernel used;
-    None when no pair has coarse features."""
-    values = [o.mmd for o in outcomes if o.mmd is not None]
-    if not values:
-        return None
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    return {"mean": float(v.mean()) if v.size else math.nan, "median": float(np.median(v)) if v.size else math.nan,
-            "num_pairs": int(v.size), "num_missing": len(values) - int(v.size), "kernel": MMD_KERNEL,
-            "bandwidths": list(MMD_BANDWIDTHS), "squared": False, "max_samples": MMD_MAX_SAMPLES,
-            "features": "img_feats_c[patches.node_masks] vs pcd_feats_c[pcd_node_masks]"}
-
-
-def depth_markdown(depths: dict[str, Any] | None) -> list[str]:
-    """The depth section of metrics.md (the table of :meth:`fsi2p.models.analysis.DepthDistribution.to_markdown`)."""
-    lines = ["", "## Interaction depths", ""]
-    if depths is None:
-        return lines + ["No interaction: the model reports no level_depths (e.g. the 2D3D-MATR baseline)."]
-    levels = depths["levels"]
-    table = DepthDistribution(torch.tensor([lv["counts"] for lv in levels], dtype=torch.long),
-                              torch.tensor([lv["percent"] for lv in levels], dtype=torch.float64),
-                              torch.tensor([lv["mean"] for lv in levels], dtype=torch.float64))
-    return lines + [f"% of the {depths['num_pairs']} pair(s) running each number of MLayers per level "
-                    "(level 1 = finest, 24x32 at full size); the mean depth in brackets.", "", table.to_markdown()]
-
-
-def mmd_markdown(stats: dict[str, Any] | None) -> list[str]:
-    """The MMD line of metrics.md."""
-    lines = ["", "## Image-point feature gap (MMD)", ""]
-    if stats is None:
-        return lines + ["No coarse features (img_feats_c / pcd_feats_c) in the model outputs."]
-    sigmas = ", ".join(f"{b:g}" for b in stats["bandwidths"])
-    missing = f"; {stats['num_missing']} pair(s) without a valid patch on one side" if stats["num_missing"] else ""
-    return lines + [f"MMD between the valid image and point coarse patch features ({stats['kernel']} kernel, "
-                    f"σ = {sigmas}; at most {stats['max_samples']} patches of each side per pair): mean "
-                    f"{_fmt(stats['mean'], 1.0, 4)}, median {_fmt(stats['median'], 1.0, 4)} over "
-                    f"{stats['num_pairs']} pair(s){missing}."]
-
-
-def _fmt(value: Any, scale: float, decimals: int) -> str:
-    if value is None or not math.isfinite(float(value)):
-        return "-"
-    return f"{float(value) * scale:.{decimals}f}"
 
 
 def extra_markdown(summary: dict[str, Any]) -> str:
     """The sections :func:`fsi2p.geometry.report.render_markdown` does not know: PnP repeats, coarse PIR,
-    interaction depths, MMD."""
+    interaction depths, MMD, the registration decision."""
     order = summary["scene_order"]
     lines: list[str] = []
     rep = summary["repeats"]
@@ -505,7 +288,7 @@ def extra_markdown(summary: dict[str, Any]) -> str:
     lines.append("| Metric | " + " | ".join([*order, "Mean"]) + " |")
     lines.append("|" + "|".join(["---"] + ["---:"] * (len(order) + 1)) + "|")
     for label, key, scale, dec in rows:
-        cells = [_fmt(rep["scenes"][s][key], scale, dec) for s in order] + [_fmt(rep["mean"][key], scale, dec)]
+        cells = [fmt(rep["scenes"][s][key], scale, dec) for s in order] + [fmt(rep["mean"][key], scale, dec)]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     pir = summary.get("coarse_pir")
     if pir is not None:
@@ -513,12 +296,13 @@ def extra_markdown(summary: dict[str, Any]) -> str:
                   "pair with bilateral overlap > 0.", ""]
         lines.append("| Metric | " + " | ".join([*order, "Mean"]) + " |")
         lines.append("|" + "|".join(["---"] + ["---:"] * (len(order) + 1)) + "|")
-        lines.append("| PIR (%) | " + " | ".join([_fmt(pir["scenes"][s], 100.0, 1) for s in order]
-                                                + [_fmt(pir["mean"], 100.0, 1)]) + " |")
+        lines.append("| PIR (%) | " + " | ".join([fmt(pir["scenes"][s], 100.0, 1) for s in order]
+                                                + [fmt(pir["mean"], 100.0, 1)]) + " |")
     if "depths" in summary:
         lines += depth_markdown(summary["depths"])
     if "mmd" in summary:
         lines += mmd_markdown(summary["mmd"])
+    lines += decision_markdown(summary.get("decision"))
     t = summary.get("timings") or {}
     if t:
         lines += ["", "## Timings (mean per pair)", "",
@@ -531,7 +315,9 @@ def pair_record(o: PairOutcome, file: str) -> dict[str, Any]:
     """The per-pair entry of metrics.json (repeat 0 metrics + RR of every repeat)."""
     m = dict(o.metrics[0])
     m.update(image_id=o.image_id, cloud_id=o.cloud_id, index=o.index, file=file,
-             rr_repeats=[float(x["rr"]) for x in o.metrics], num_inliers=o.registrations[0].num_inliers)
+             rr_repeats=[float(x["rr"]) for x in o.metrics], num_inliers=o.registrations[0].num_inliers,
+             accepted=o.decisions[0].registered, decision=o.decisions[0].reason,
+             inlier_ratio=o.decisions[0].inlier_ratio, match_score=o.decisions[0].match_score)
     if o.pir is not None:
         m["pir"] = o.pir
     if o.level_depths is not None:
@@ -718,6 +504,7 @@ def summarise(run: EvalRun, outcomes: list[PairOutcome], records: list[dict[str,
     summary["coarse_pir"] = pir_statistics(outcomes, summary["scene_order"])
     summary["depths"] = depth_statistics(outcomes, run.cfg.model.policy.l_max)
     summary["mmd"] = mmd_statistics(outcomes)
+    summary["decision"] = decision_statistics(outcomes, run.cfg.eval)
     pnp_times = [r.timings.get("pnp", math.nan) for o in outcomes for r in o.registrations]
     summary["timings"] = {"device": str(run.device), "model_s_mean": _finite_mean([o.t_model for o in outcomes]),
                           "pnp_s_mean": _finite_mean(pnp_times), "elapsed_s": elapsed}
@@ -781,50 +568,3 @@ def evaluate(checkpoint: str | os.PathLike, data_root: str | os.PathLike, out: s
 
 # --------------------------------------------------------------------------------------------------------------------
 # CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True,
-                        help="checkpoint folder, its model.safetensors, or a run folder (uses checkpoints/last)")
-    parser.add_argument("--data", required=True, help="prepared dataset folder (metadata/ + data/)")
-    parser.add_argument("--split", default=None, help="split to evaluate (default: the config's data.test_split)")
-    parser.add_argument("--out", required=True, help="output folder: metrics.json, metrics.md, pairs/")
-    parser.add_argument("--pnp", default=None,
-                        help=f"PnP backend: {' | '.join(PNP_BACKENDS)} (default: eval.pnp_backend)")
-    parser.add_argument("--repeats", type=int, default=None,
-                        help="PnP runs per pair with seeds S..S+N-1; reports RR mean and std (default: eval.repeats)")
-    parser.add_argument("--seed", type=int, default=None, help="first PnP seed S (default: eval.seed)")
-    parser.add_argument("--max-pairs", type=int, default=None, help="evaluate only the first N pairs")
-    parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
-    parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="eval.* / data.* / model.matching.* / model.patches.stride overrides, e.g. "
-                        "eval.num_correspondences=500 model.matching.fine_topk=2 data.num_workers=0")
-    _accept_overrides_anywhere(parser)
-
-
-def check_arguments(args: argparse.Namespace) -> None:
-    """The command line's own checks (one-line errors before anything is loaded)."""
-    out = Path(os.path.abspath(args.out))
-    if out.exists() and not out.is_dir():
-        raise FsI2PError(f"--out {out}: exists and is not a folder")
-    if args.max_pairs is not None and args.max_pairs < 1:
-        raise FsI2PError(f"--max-pairs must be >= 1, got {args.max_pairs}")
-    if not Path(args.data).is_dir():
-        raise FsI2PError(f"--data {args.data}: dataset folder not found")
-
-
-def run(args: argparse.Namespace, *, data: DataSource | None = None,
-        model_builder: Callable[[Any], nn.Module] | None = None) -> int:
-    check_arguments(args)
-    evaluate(args.checkpoint, args.data, args.out, split=args.split, pnp_backend=args.pnp, repeats=args.repeats,
-             seed=args.seed, max_pairs=args.max_pairs, overrides=list(args.overrides), device=args.device,
-             data=data, model_builder=model_builder)
-    return 0
-
-
-def main(argv: list[str] | None = None, *, data: DataSource | None = None,
-         model_builder: Callable[[Any], nn.Module] | None = None) -> int:
-    """``fsi2p eval`` with injectable data/model (tests run their stand-ins through the real CLI code)."""
-    from fsi2p.cli import run_subcommand
-
-    return run_subcommand("fsi2p eval", add_arguments, run, argv, data=data, model_builder=model_builder)

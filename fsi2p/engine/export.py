@@ -17,7 +17,6 @@ re-estimating after averaging.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
 from collections.abc import Iterable, Iterator
@@ -95,26 +94,3 @@ def export_weights(src: str | os.PathLike | list[str | os.PathLike], dst: str | 
         state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
     meta["dtype"] = "float16" if half else "as trained"
     return ckpt.save_weights(dst, state, cfg, extra=meta)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, nargs="+",
-                        help="model.safetensors, checkpoint folder or run folder; several of one model are averaged")
-    parser.add_argument("--out", required=True, help="output .safetensors file")
-    parser.add_argument("--half", action="store_true", help="store floating-point weights as fp16")
-    parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="inference settings stored with the weights (eval.* / model.matching.*), e.g. "
-                             "eval.reprojection_error=20 model.matching.num_correspondences=256")
-
-
-def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if out.suffix != ".safetensors":
-        raise FsI2PError(f"--out {out}: must end in .safetensors")
-    if out.is_dir():
-        raise FsI2PError(f"--out {out}: is a folder")
-    path = export_weights(args.checkpoint, out, half=args.half, overrides=list(args.overrides))
-    size = path.stat().st_size / 2**20
-    what = f", the average of {len(args.checkpoint)}" if len(args.checkpoint) > 1 else ""
-    print(f"wrote {path} ({size:.1f} MiB{', fp16' if args.half else ''}{what})")
-    return 0

@@ -1,8 +1,10 @@
-"""One pair through the model and PnP: the shared inference path of ``fsi2p eval``, the API and the demo.
+"""One pair through the model, PnP and the registration decision: the one inference path of ``fsi2p eval``,
+``fsi2p register``, the API and the demo.
 
-    corr, reg = register_batch(model, batch)             # batch: fsi2p.records.Batch (from fsi2p.data.collate)
-    reg.transform                                         # (4, 4) cloud -> camera
-    reg.timings                                           # {"model": s, "pnp": s, "total": s}
+    result = infer(model, batch, cfg.eval, seed=0)       # batch: fsi2p.records.Batch (from fsi2p.data.collate)
+    result.registration.transform                         # (4, 4) cloud -> camera
+    result.decision.registered, result.decision.reason    # whether the pose can be trusted, and why
+    result.registration.timings                           # {"model": s, "pnp": s, "total": s}
 
 Model interface (``fsi2p.models.model``): in eval mode under ``no_grad``, ``model(batch)`` returns a dict with at
 least ``corr_pixels`` (M, 2) (u, v) pixels of the batch image, ``corr_scores`` (M,) and either ``corr_points``
@@ -10,13 +12,19 @@ least ``corr_pixels`` (M, 2) (u, v) pixels of the batch image, ``corr_scores`` (
 (``coarse_img_idx``, ``coarse_pcd_idx``, ``level_depths``, ...) are passed on.
 
 The pieces are public so the evaluator can run the model once and PnP several times:
-:func:`run_model` -> :func:`select_correspondences` -> :func:`solve_correspondences`.
+:func:`match` (:func:`run_model` -> :func:`select_matches`) -> :func:`solve` -> :func:`decide`.
+
+The decision (:func:`decide`): a pose is *registered* when PnP found one with at least ``eval.min_inliers``
+inliers, an inlier ratio of at least ``eval.min_inlier_ratio`` and a mean match score of its inliers of at least
+``eval.min_match_score``; the defaults were chosen on validation splits for a precision of 95 % or more
+(docs/results.md, "When is a pose right?").
 Everything follows the model's device; nothing is hard-coded to CUDA.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -24,6 +32,7 @@ import torch
 from torch import nn
 
 from fsi2p.errors import FsI2PError
+from fsi2p.geometry.camera import scaled_radius
 from fsi2p.geometry.pnp import PNP_BACKENDS, solve_pnp
 from fsi2p.records import Batch, Correspondences, Registration
 
@@ -91,10 +100,10 @@ def _batch_device(batch: Any) -> torch.device:
     return image.device if torch.is_tensor(image) else torch.device("cpu")
 
 
-def select_correspondences(outputs: dict[str, Any], num_correspondences: int | None = None,
-                           cloud: Any = None) -> Correspondences:
-    """The model's fine correspondences as a :class:`Correspondences` (pixels (M, 2) f64 (u, v), points (M, 3) f64
-    cloud frame, scores (M,) f64).
+def select_matches(outputs: dict[str, Any], num_correspondences: int | None = None,
+                   cloud: Any = None) -> tuple[Correspondences, np.ndarray]:
+    """The model's fine correspondences (pixels (M, 2) f64 (u, v), points (M, 3) f64 cloud frame, scores (M,) f64)
+    and their rows in ``cloud`` ((M,) int64; -1 where the model gives points, not indices).
 
     cloud: (N0, 3) stage-0 cloud the model saw, used when the outputs give ``corr_point_indices`` instead of
     ``corr_points``.
@@ -108,24 +117,32 @@ def select_correspondences(outputs: dict[str, Any], num_correspondences: int | N
     if missing:
         raise FsI2PError(f"model outputs lack {', '.join(missing)} (has: {', '.join(sorted(outputs))})")
     pixels = np.asarray(outputs["corr_pixels"], dtype=np.float64).reshape(-1, 2)
+    rows = np.full(len(pixels), -1, dtype=np.int64)
+    if "corr_point_indices" in outputs:
+        rows = np.asarray(outputs["corr_point_indices"], dtype=np.int64).reshape(-1)
     if "corr_points" in outputs:
         points = np.asarray(outputs["corr_points"], dtype=np.float64).reshape(-1, 3)
     else:
         cloud_np = np.asarray(_to_numpy(cloud), dtype=np.float64).reshape(-1, 3)
-        idx = np.asarray(outputs["corr_point_indices"], dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < 0 or idx.max() >= len(cloud_np)):
+        if rows.size and (rows.min() < 0 or rows.max() >= len(cloud_np)):
             raise FsI2PError(f"corr_point_indices out of range for a cloud of {len(cloud_np)} points")
-        points = cloud_np[idx]
+        points = cloud_np[rows]
     scores = np.asarray(outputs["corr_scores"], dtype=np.float64).reshape(-1)
-    if not pixels.shape[0] == points.shape[0] == scores.shape[0]:
+    if not pixels.shape[0] == points.shape[0] == scores.shape[0] == rows.shape[0]:
         raise FsI2PError(f"model outputs disagree: {pixels.shape[0]} corr_pixels, {points.shape[0]} corr_points, "
                          f"{scores.shape[0]} corr_scores")
     if num_correspondences is not None:
         if int(num_correspondences) < 1:
             raise FsI2PError(f"num_correspondences must be >= 1 or None, got {num_correspondences}")
         order = np.argsort(-scores, kind="stable")[: int(num_correspondences)]
-        pixels, points, scores = pixels[order], points[order], scores[order]
-    return Correspondences(pixels=pixels, points=points, scores=scores)
+        pixels, points, scores, rows = pixels[order], points[order], scores[order], rows[order]
+    return Correspondences(pixels=pixels, points=points, scores=scores), rows
+
+
+def select_correspondences(outputs: dict[str, Any], num_correspondences: int | None = None,
+                           cloud: Any = None) -> Correspondences:
+    """:func:`select_matches` without the rows."""
+    return select_matches(outputs, num_correspondences, cloud)[0]
 
 
 def solve_correspondences(corr: Correspondences, K: Any, *, pnp_backend: str = "opencv", iterations: int = 50000,
@@ -155,21 +172,77 @@ def solve_correspondences(corr: Correspondences, K: Any, *, pnp_backend: str = "
     return reg
 
 
-def register_batch(model: nn.Module, batch: Batch, *, pnp_backend: str = "opencv", iterations: int = 50000,
-                   reprojection_error: float = 8.0, confidence: float = 0.99, seed: int | None = 0,
-                   num_correspondences: int | None = None) -> tuple[Correspondences, Registration]:
-    """Run ``model`` on ``batch`` (eval, no_grad, the model's device), keep the top-``num_correspondences`` matches
-    by score (None = all), and estimate the cloud -> camera transform by PnP-RANSAC with ``batch.K``.
+def solve(corr: Correspondences, K: Any, settings: Any, pixel_scale: float = 1.0, seed: int | None = 0
+          ) -> Registration:
+    """PnP-RANSAC on ``corr`` with the ``eval.*`` settings (backend, iterations, confidence, and the reprojection
+    threshold given at ``data.pixel_reference_width``, scaled here by the batch's ``pixel_scale``)."""
+    return solve_correspondences(corr, K, pnp_backend=settings.pnp_backend, iterations=settings.pnp_iterations,
+                                 reprojection_error=scaled_radius(settings.reprojection_error, pixel_scale),
+                                 confidence=settings.confidence, seed=seed)
 
-    Defaults are the paper's evaluation (OpenCV P3P-RANSAC, 50000 iterations, 8 px, confidence 0.99).
-    Returns (correspondences fed to PnP, registration); ``registration.timings`` holds "model" (forward),
-    "pnp" and "total" seconds.
+
+@dataclass(frozen=True)
+class Decision:
+    """Whether a registration is trusted (``registered``), with the reason in words, and what the rule read."""
+
+    registered: bool
+    reason: str
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
+    match_score: float = 0.0  # mean model score of the inlier matches
+
+
+def decide(reg: Registration, corr: Correspondences, settings: Any) -> Decision:
+    """The registration decision (module docstring) for ``reg`` on ``corr`` under ``settings`` (``eval.*``)."""
+    n, m = int(reg.num_inliers), len(corr)
+    ratio = n / m if m else 0.0
+    inl = np.asarray(reg.inliers, dtype=bool)
+    score = float(np.mean(corr.scores[inl])) if n else 0.0
+    seen = {"num_inliers": n, "inlier_ratio": ratio, "match_score": score}
+    if not reg.success:
+        return Decision(False, f"PnP-RANSAC found no pose ({m} correspondences)", **seen)
+    checks = [(n >= settings.min_inliers, f"{n} inliers, fewer than {settings.min_inliers}"),
+              (ratio >= settings.min_inlier_ratio,
+               f"inlier ratio {ratio:.2f} below {settings.min_inlier_ratio:.2f}"),
+              (score >= settings.min_match_score,
+               f"mean inlier match score {score:.2f} below {settings.min_match_score:.2f}")]
+    failed = [why for ok, why in checks if not ok]
+    if failed:
+        return Decision(False, "; ".join(failed), **seen)
+    return Decision(True, f"{n} inliers ({ratio:.0%} of {m}), mean inlier match score {score:.2f}", **seen)
+
+
+@dataclass
+class Inference:
+    """One pair through :func:`infer`. corr: the matches fed to PnP, pixels in the batch image's resolution;
+    rows: (M,) rows of ``batch.points[0]`` (-1 unknown); outputs: the other requested model outputs."""
+
+    corr: Correspondences
+    rows: np.ndarray
+    registration: Registration
+    decision: Decision
+    outputs: dict[str, Any] = field(default_factory=dict)
+
+
+def match(model: nn.Module, batch: Batch, settings: Any, keys: tuple[str, ...] = (),
+          post: Callable[[Any, dict[str, Any]], dict[str, Any]] | None = None
+          ) -> tuple[Correspondences, np.ndarray, dict[str, Any], float]:
+    """The model's matches of one pair, the top ``eval.num_correspondences`` by score: (corr, rows, outputs,
+    forward seconds); ``keys`` / ``post`` as :func:`run_model`."""
+    outputs, t_model = run_model(model, batch, (*CORRESPONDENCE_OUTPUTS, *keys), post=post)
+    corr, rows = select_matches(outputs, settings.num_correspondences, cloud=batch.points[0])
+    return corr, rows, outputs, t_model
+
+
+def infer(model: nn.Module, batch: Batch, settings: Any, *, seed: int | None = 0, keys: tuple[str, ...] = (),
+          post: Callable[[Any, dict[str, Any]], dict[str, Any]] | None = None) -> Inference:
+    """Matches -> PnP-RANSAC (``seed``) -> decision for one batch, with the ``eval.*`` ``settings``.
+
+    ``registration.timings`` holds "model" (forward), "pnp" and "total" seconds.
     """
     start = time.perf_counter()
-    outputs, t_model = run_model(model, batch, CORRESPONDENCE_OUTPUTS)
-    corr = select_correspondences(outputs, num_correspondences, cloud=batch.points[0])
-    reg = solve_correspondences(corr, batch.K, pnp_backend=pnp_backend, iterations=iterations,
-                                reprojection_error=reprojection_error, confidence=confidence, seed=seed)
+    corr, rows, outputs, t_model = match(model, batch, settings, keys, post)
+    reg = solve(corr, batch.K, settings, getattr(batch, "pixel_scale", 1.0), seed)
     reg.timings["model"] = t_model
     reg.timings["total"] = time.perf_counter() - start
-    return corr, reg
+    return Inference(corr, rows, reg, decide(reg, corr, settings), outputs)

@@ -16,8 +16,8 @@ from typing import Sequence
 import numpy as np
 
 
-from fsi2p.data.synth_render import cast_rays
-from fsi2p.data.synth_scene import Scene
+from fsi2p.data.synth.render import cast_rays
+from fsi2p.data.synth.scene import Scene
 from fsi2p.errors import FsI2PError
 
 # trajectory constants: per waypoint (every 20 frames) a step of STEP_M metres and a turn of the view direction

@@ -1,6 +1,7 @@
-"""The ``fsi2p`` command line. It only parses arguments and calls the engine, data or API modules.
+"""The ``fsi2p`` command line: the only place that parses arguments; it calls the engine, data or API modules.
 
-Every sub-command lives in a module exposing ``add_arguments(parser)`` and ``run(args) -> int``. User errors
+Every sub-command lives in its own module here (``fsi2p/cli/<command>.py``) exposing ``add_arguments(parser)`` and
+``run(args) -> int``. User errors
 (:class:`fsi2p.errors.FsI2PError`, bad arguments) print one line ``error: ...`` and exit with code 2.
 """
 
@@ -15,14 +16,14 @@ from fsi2p.errors import FsI2PError
 
 # name -> (module, help). Modules are imported lazily so `fsi2p --help` stays fast.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("fsi2p.data.synth", "render procedural indoor RGB-D scenes in a raw dataset layout"),
-    "prepare": ("fsi2p.data.prepare", "build 2D3D-MATR-style pairs from raw 7-Scenes / RGB-D V2 / synth frames"),
-    "check": ("fsi2p.data.check", "verify prepared pairs: cloud projected with the GT pose vs depth, GT-PnP"),
-    "train": ("fsi2p.engine.train", "train a model (single process, or under torchrun for DDP)"),
-    "eval": ("fsi2p.engine.evaluate", "evaluate a checkpoint with the 2D3D-MATR protocol"),
-    "register": ("fsi2p.api", "register your own image + intrinsics + point cloud"),
-    "demo": ("fsi2p.demo", "register synthetic (or your raw) pairs with the shipped model, no download needed"),
-    "export": ("fsi2p.engine.export", "slim a checkpoint to one weights file (optionally fp16) for sharing"),
+    "synth": ("fsi2p.cli.synth", "render procedural indoor RGB-D scenes in a raw dataset layout"),
+    "prepare": ("fsi2p.cli.prepare", "build 2D3D-MATR-style pairs from raw 7-Scenes / RGB-D V2 / synth frames"),
+    "check": ("fsi2p.cli.check", "verify prepared pairs: cloud projected with the GT pose vs depth, GT-PnP"),
+    "train": ("fsi2p.cli.train", "train a model (single process, or under torchrun for DDP)"),
+    "eval": ("fsi2p.cli.eval", "evaluate a checkpoint with the 2D3D-MATR protocol"),
+    "register": ("fsi2p.cli.register", "register your own image + intrinsics + point cloud"),
+    "demo": ("fsi2p.cli.demo", "register synthetic (or your raw) pairs with the shipped model, no download needed"),
+    "export": ("fsi2p.cli.export", "slim a checkpoint to one weights file (optionally fp16) for sharing"),
 }
 
 

@@ -13,9 +13,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from fsi2p.data import synth_textures as tx
+from fsi2p.data.synth import textures as tx
 
-from fsi2p.data.synth_scene import Scene
+from fsi2p.data.synth.scene import Scene
 
 # sensor model constants
 MIN_RANGE = 0.35  # metres; nearer surfaces give no depth (Kinect-like)

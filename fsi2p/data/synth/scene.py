@@ -1,8 +1,8 @@
 """Procedural rooms for the synthetic benchmark: records (:class:`Box`, :class:`Scene`) and :func:`make_scene`.
 
 A room of 3-6 m with furniture (cabinets, tables with legs and objects, crates, a door, posters), textures from
-:mod:`fsi2p.data.synth_textures` and point lights, fully determined by a seed. Rendering: :mod:`synth_render`;
-camera paths: :mod:`synth_trajectory`; files and presets: :mod:`synth`.
+:mod:`fsi2p.data.synth.textures` and point lights, fully determined by a seed. Rendering: :mod:`fsi2p.data.synth.render`;
+camera paths: :mod:`fsi2p.data.synth.trajectory`; files and presets: :mod:`fsi2p.data.synth.benchmark`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from fsi2p.data import synth_textures as tx
+from fsi2p.data.synth import textures as tx
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -3,7 +3,7 @@
 Procedural rooms of 3–6 m with furniture (cabinets, tables with legs, boxes at several sizes, posters, a door) are
 rendered by a vectorised numpy ray caster (ray/axis-aligned-box slab tests over all pixels at once; boxes rotated
 about the vertical axis are handled by moving the rays into the box frame). Surfaces carry distinctive, repetitive
-(the same pattern at two or three physical scales) or nearly textureless albedo (:mod:`fsi2p.data.synth_textures`)
+(the same pattern at two or three physical scales) or nearly textureless albedo (:mod:`fsi2p.data.synth.textures`)
 under Lambertian shading with point lights and an ambient term. A Kinect-like sensor model adds depth noise
 σ_z = 1.2 mm + 1.9 mm·(z − 0.4 m)², holes at grazing angles, on dark surfaces, at depth edges and in random blobs, a
 maximum range, and mild colour noise with a per-frame exposure change. Cameras follow smooth hand-held trajectories
@@ -45,7 +45,6 @@ validation one stalled at 0.065, so version 3 adds forty more (57 training rooms
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -60,11 +59,9 @@ import cv2
 import numpy as np
 
 from fsi2p.data.io import write_depth, write_image
-# the package's synthetic-scene API lives here too (tests, benchmarks and users import it from fsi2p.data.synth)
-from fsi2p.data.synth_render import (Frame, Hits, camera_rays, cast_image, cast_ray_reference,  # noqa: F401
-                                     cast_rays, depth_sigma, render_frame, sensor_depth, surface_attributes)
-from fsi2p.data.synth_scene import Box, Material, Scene, make_scene  # noqa: F401
-from fsi2p.data.synth_trajectory import Focus, free_space, look_at, make_focus, make_trajectory  # noqa: F401
+from fsi2p.data.synth.render import render_frame
+from fsi2p.data.synth.scene import Scene, make_scene
+from fsi2p.data.synth.trajectory import make_focus, make_trajectory
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import intrinsics, scale_intrinsics
 from fsi2p.geometry.se3 import matrix_to_quaternion
@@ -111,7 +108,7 @@ SEEN_ROOMS = {
     "width": 320,
     "noise": True,
     # version 2: every sequence of a room stays in one viewing region and looks at one part of the room (see
-    # fsi2p.data.synth_trajectory); version 1's free walks saw different walls in training and test sequences
+    # fsi2p.data.synth.trajectory); version 1's free walks saw different walls in training and test sequences
     "preset_version": 2,
     "trajectories": "focus",
     # sequence numbers (1-based), the same in every room
@@ -314,7 +311,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
     ``first_sequence`` numbers (and seeds) the rendered sequences from there on: ``sequences=1, first_sequence=5``
     renders just sequence 5 of each room, exactly as a 5-sequence run of the same seed and frame count does.
     ``trajectories``: "walk" (free walks through the whole room) or "focus" (all sequences of a room in one viewing
-    region, looking at one part of it; :func:`~fsi2p.data.synth_trajectory.make_focus`).
+    region, looking at one part of it; :func:`~fsi2p.data.synth.trajectory.make_focus`).
     ``extra_train_sequences`` and ``extra_train_rooms`` are only recorded in synth.json (see
     :func:`generate_benchmark`).
     Output appears atomically: everything is written to a hidden folder beside ``out`` and renamed at the end.
@@ -452,62 +449,3 @@ def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: i
                     noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
                     trajectories=p.get("trajectories", "walk"), extra_train_sequences=extra_train_sequences,
                     extra_train_rooms=extra_train_rooms, **split_args)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="output folder (must not exist or be empty)")
-    parser.add_argument("--format", default=None, help="raw layout: 7scenes (default) or rgbdv2")
-    parser.add_argument("--scenes", type=int, default=None, help="number of rooms (default 2)")
-    parser.add_argument("--frames", type=int, default=None,
-                        help="frames per scene (7scenes: split over --sequences sequences; default 100)")
-    parser.add_argument("--sequences", type=int, default=None, help="7scenes: sequences per scene (default 2)")
-    parser.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
-    parser.add_argument("--height", type=int, default=None, help="image height (default 480)")
-    parser.add_argument("--width", type=int, default=None, help="image width (default 640)")
-    parser.add_argument("--no-noise", action="store_true", help="ideal sensor: exact depth, no colour noise")
-    parser.add_argument("--trajectories", default=None, choices=TRAJECTORIES,
-                        help="walk (default: free walks through each room) or focus (every sequence of a room in one "
-                             "viewing region, looking at one part of it)")
-    parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
-    parser.add_argument("--preset", default=None,
-                        help="a fixed synthetic benchmark (fixes all else): 'benchmark' (unseen test rooms) or "
-                             "'seen-rooms' (held-out sequences of the training rooms, the 7-Scenes protocol)")
-    parser.add_argument("--extra-train-sequences", type=int, default=0,
-                        help="with --preset seen-rooms: that many more training sequences per room (numbered 6, 7, "
-                             "...); the preset's validation and test sequences stay byte-identical (default 0)")
-    parser.add_argument("--extra-train-rooms", type=int, default=0,
-                        help="with --preset benchmark: that many more training rooms (synth_60, ...); the preset's "
-                             "rooms, its validation and test rooms included, stay byte-identical (default 0)")
-
-
-def run(args: argparse.Namespace) -> int:
-    fixed = ("format", "scenes", "frames", "sequences", "seed", "height", "width", "trajectories")
-    if args.preset is not None:
-        preset_spec(args.preset)
-        given = [f"--{k}" for k in fixed if getattr(args, k) is not None] + (["--no-noise"] if args.no_noise else [])
-        if given:
-            raise FsI2PError(f"--preset {args.preset} fixes {', '.join(given)}; leave them out")
-        desc = generate_benchmark(args.out, workers=args.workers, preset=args.preset,
-                                  extra_train_sequences=args.extra_train_sequences,
-                                  extra_train_rooms=args.extra_train_rooms)
-    else:
-        if args.extra_train_sequences:
-            raise FsI2PError("--extra-train-sequences needs --preset seen-rooms")
-        if args.extra_train_rooms:
-            raise FsI2PError("--extra-train-rooms needs --preset benchmark")
-        def val(name: str, default: Any) -> Any:
-            v = getattr(args, name)
-            return default if v is None else v
-
-        desc = generate(args.out, fmt=val("format", "7scenes"), scenes=val("scenes", 2), frames=val("frames", 100),
-                        seed=val("seed", 0), height=val("height", 480), width=val("width", 640),
-                        sequences=val("sequences", 2), noise=not args.no_noise, workers=args.workers,
-                        trajectories=val("trajectories", "walk"))
-    n = desc["scenes"] * desc["frames_per_scene"]
-    print(f"wrote {desc['scenes']} scenes, {n} frames at {desc['width']}x{desc['height']} ({desc['format']}) to "
-          f"{args.out} in {desc['seconds']:.1f} s")
-    return 0

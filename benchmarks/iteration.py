@@ -2,14 +2,14 @@
 
     python benchmarks/iteration.py --data PREPARED [--configs baseline-cpu-small baseline-7scenes] [--repeats 3]
     python benchmarks/iteration.py --data PREPARED --configs 'baseline-cpu-small+train.precompute_geometry=false' \
-        baseline-cpu-small 'baseline-cpu-small+train.channels_last=true' 'baseline-cpu-small+train.compile=true'
+        baseline-cpu-small 'baseline-cpu-small+train.amp=bf16'
 
 Each spec ``NAME[+key=value...]`` is a config and its overrides; all run on the same prepared pairs through the
 trainer's own dataset and collate (resized to the config's image size; ``train_max_points`` points for training,
 ``test_max_points`` for inference; configs without "cpu-small" in their name run at paper size, 480x640 and 20 000
 points). The specs are timed **interleaved**: every round runs one iteration of each, so a load change on the
 machine hits all of them alike. A training iteration is forward + loss + backward + Adam step on augmented data,
-with the config's ``train.*`` speed switches (``channels_last``, ``compile``, ``amp``); the data path (dataset item
+with the config's ``train.amp``; the data path (dataset item
 + collate, and the batch geometry when ``train.precompute_geometry`` moves it there, as the trainer's loader worker
 does) is timed apart. Inference is the eval-mode forward (coarse + fine matching) plus PnP. Writes
 benchmarks/results/iteration.{json,md}. Timings are medians after one warm-up round; compare ratios within a run.
@@ -65,7 +65,6 @@ class Bench:
         self.collate = default_collate(cfg, "train")
         torch.manual_seed(0)
         self.model = build_model(cfg.model).to(device)
-        self.model.set_speed_options(channels_last=tc.channels_last, compile=tc.compile)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=tc.lr)
         self.times: dict[str, list[float]] = {"data_s": [], "train_iteration_s": [], "inference_s": []}
 

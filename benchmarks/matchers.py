@@ -40,8 +40,8 @@ BACKBONE_PREFIXES = ("image_backbone.", "point_backbone.")
 # any dataset size see the same schedule; the weight average is what is evaluated.
 RECIPE = ["train.lr=1e-4", "train.lr_schedule=iteration", "train.lr_step=1000", "train.lr_gamma=0.9",
           "train.warmup_iterations=100", "train.ema_decay=0.998", "train.epochs=100000", "train.log_every=25",
-          "train.checkpoint_every=250", "train.max_val_pairs=24", "train.val_every=1", "train.lr_multipliers=[]",
-          "train.anneal_iterations=0", "train.grad_clip_norm=null", "train.init_strict=false",
+          "train.checkpoint_every=250", "train.max_val_pairs=24", "train.val_every=1", "train.grad_clip_norm=null",
+          "train.init_strict=false",
           "train.freeze=[image_backbone,point_backbone]", "data.num_workers=1"]
 REFERENCE_EVAL = ["--repeats", "5", "--pnp", "opencv", "eval.reprojection_error=8.0", "eval.pnp_iterations=50000",
                   "eval.confidence=0.99", "eval.num_correspondences=null"]
@@ -205,8 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.fill_shard is not None:
         shard, shards = (int(x) for x in args.fill_shard.split("/"))
         return fill_cache(args, base_yaml, overrides[arms[0]], shard, shards)
-    fill = [[sys.executable, __file__, *(argv if argv is not None else sys.argv[1:]), "--fill-shard", f"{k}/{args.jobs}"]
-            for k in range(args.jobs)]
+    given = argv if argv is not None else sys.argv[1:]
+    fill = [[sys.executable, __file__, *given, "--fill-shard", f"{k}/{args.jobs}"] for k in range(args.jobs)]
     with ThreadPoolExecutor(args.jobs) as pool:
         codes = [r["rc"] for r in pool.map(lambda c: launch(c, args.runs / "fill.log"), fill)]
     if any(codes):

@@ -58,6 +58,7 @@ from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import validate_intrinsics
 from fsi2p.geometry.pnp import PNP_BACKENDS
 from fsi2p.records import Correspondences, Pair
+from fsi2p.reference import DEPTH_LIMIT
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEMO_CHECKPOINT = ASSETS / "demo.safetensors"  # synthetic seen rooms: what `fsi2p demo` registers
@@ -149,10 +150,13 @@ class RegistrationResult:
 
 
 def check_image(image: Any, name: str = "image") -> np.ndarray:
-    """(H, W), (H, W, 1) or (H, W, 3) uint8 (or float in [0, 1]) -> (H, W, 3) uint8 RGB; FsI2PError otherwise."""
+    """(H, W), (H, W, 1), (H, W, 3) or (H, W, 4) uint8 (or float in [0, 1]) -> (H, W, 3) uint8 RGB (alpha dropped,
+    as :func:`fsi2p.data.io.read_image` does for files); FsI2PError otherwise."""
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, :3]
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)  # grey -> RGB, as fsi2p.data.io.read_image does
     if img.ndim != 3 or img.shape[2] != 3:
@@ -175,8 +179,14 @@ def check_seed(seed: Any) -> int:
     return int(seed)
 
 
-def check_depth(depth: Any, image_shape: tuple[int, int], name: str = "depth") -> np.ndarray:
-    """(H, W) metres aligned with the image -> float32 with every non-finite / negative value set to 0 (invalid)."""
+def check_depth(depth: Any, image_shape: tuple[int, int], name: str = "depth", *, depth_scale: float | None = None,
+                depth_limit: float = DEPTH_LIMIT, scale_name: str = "depth_scale") -> np.ndarray:
+    """(H, W) depth aligned with the image -> float32 metres with every non-finite / negative value set to 0.
+
+    ``depth_scale``: raw units per metre (the array is divided by it); None = the array is in metres, and then an
+    integer array (raw sensor units, presumably) is refused. A map with no pixel in (0, ``depth_limit``] is refused
+    with the likely unit named: depth 1000 times too far is what a wrong scale looks like.
+    """
     d = np.asarray(depth)
     if d.ndim == 3 and d.shape[2] == 1:
         d = d[:, :, 0]
@@ -187,10 +197,19 @@ def check_depth(depth: Any, image_shape: tuple[int, int], name: str = "depth") -
     if d.shape != tuple(image_shape):
         raise FsI2PError(f"{name} is {d.shape[1]}x{d.shape[0]} (WxH) but the image is "
                          f"{image_shape[1]}x{image_shape[0]}; they must be aligned pixel for pixel")
+    if depth_scale is None and d.dtype.kind in "iu":
+        raise FsI2PError(f"{name} is an integer ({d.dtype}) array, presumably raw sensor units: give depth in metres "
+                         f"as floats, or {scale_name} (raw units per metre: 1000 for millimetres, 5000 for TUM)")
     d = np.asarray(d, dtype=np.float32).copy()
+    if depth_scale is not None:
+        d /= np.float32(depth_scale)
     d[~np.isfinite(d) | (d < 0)] = 0.0
     if not (d > 0).any():
         raise FsI2PError(f"{name} has no valid pixel (all 0 / invalid); check the depth scale or leave depth out")
+    if not ((d > 0) & (d <= depth_limit)).any():
+        median = float(np.median(d[d > 0]))
+        raise FsI2PError(f"{name} has no pixel within 0-{depth_limit:g} m (median of its valid pixels {median:.4g} m): "
+                         f"is it in metres? ({scale_name} = raw units per metre, e.g. 1000 for millimetres)")
     return d
 
 
@@ -302,7 +321,8 @@ class Registrator:
     def from_checkpoint(cls, path: str | os.PathLike | None = None, device: str = "auto", *,
                         model_builder: Callable[[Any], nn.Module] | None = None, **kwargs: Any) -> "Registrator":
         """Load a checkpoint (``model.safetensors``, a checkpoint folder or a run folder; None = the shipped real-desk
-        model, as ``fsi2p register``). Weights are safetensors and the config JSON in its metadata: nothing is unpickled.
+        model, as ``fsi2p register``). Weights are safetensors and the config JSON in its metadata: nothing is
+        unpickled.
         device: "auto" (CUDA when available) | "cpu" | "cuda" | "cuda:N". kwargs go to :class:`Registrator`."""
         from fsi2p.engine import checkpoint as ckpt
         from fsi2p.engine.checkpoint import find_weights
@@ -320,8 +340,8 @@ class Registrator:
         return cls(model, cfg, dev, source=str(weights), **kwargs)
 
     # ------------------------------------------------------------------------------------------------ one pair
-    def prepare(self, image: Any, cloud: Any, K: Any, depth: Any = None, *, seed: int = 0
-                ) -> tuple[Any, dict[str, Any]]:
+    def prepare(self, image: Any, cloud: Any, K: Any, depth: Any = None, *, seed: int = 0,
+                depth_scale: float | None = None) -> tuple[Any, dict[str, Any]]:
         """Checked inputs -> (Batch for the model, info: kept cloud rows, sizes, model K, warnings)."""
         from fsi2p.data.dataset import resize_view
 
@@ -333,7 +353,8 @@ class Registrator:
         if h < gh or w < gw:  # upsampled to the model's size it would still "register": refuse instead
             raise FsI2PError(f"image is {w}x{h} px, smaller than the model's {gw}x{gh} patch grid (one pixel per "
                              f"coarse patch at least)")
-        dep = None if depth is None else check_depth(depth, (h, w))
+        dep = None if depth is None else check_depth(depth, (h, w), depth_scale=depth_scale,
+                                                     depth_limit=self.cfg.data.depth_limit)
         size = model_image_size(self.cfg, h, w)
         img_m, dep_m, K_m = resize_view(img, dep, K, size)
         keep = subsample_indices(len(pts), self.max_points, seed)
@@ -356,11 +377,12 @@ class Registrator:
         return batch, {"keep": keep, "input_size": (h, w), "model_size": size, "K_model": K_m, "warnings": warnings}
 
     def __call__(self, image: Any, cloud: Any, K: Any, depth: Any = None, *, pnp: str = "poselib",
-                 seed: int = 0) -> RegistrationResult:
+                 seed: int = 0, depth_scale: float | None = None) -> RegistrationResult:
         """Register one pair.
 
-        image: (H, W, 3) uint8 RGB (or (H, W) grey), any size. cloud: (N, 3) metres, own frame. K: (3, 3) of
-        ``image``. depth: (H, W) metres aligned with ``image`` (0 = invalid) or None.
+        image: (H, W, 3) uint8 RGB (or (H, W) grey, or RGBA), any size. cloud: (N, 3) metres, own frame (extra
+        columns dropped). K: (3, 3) of ``image``. depth: (H, W) aligned with ``image`` (0 = invalid) or None, in
+        metres, or in raw units with ``depth_scale`` (units per metre, e.g. 1000 for a uint16 millimetre map).
         pnp: "poselib" | "opencv" | "usac".
         seed: PnP RANSAC seed and the cloud subsampling seed; same inputs + seed give the same result.
         """
@@ -373,7 +395,7 @@ class Registrator:
             raise FsI2PError(f"unknown PnP backend {pnp!r}; choose one of {', '.join(PNP_BACKENDS)}")
         seed = check_seed(seed)
         start = time.perf_counter()
-        batch, info = self.prepare(image, cloud, K, depth, seed=seed)
+        batch, info = self.prepare(image, cloud, K, depth, seed=seed, depth_scale=depth_scale)
         t_pre = time.perf_counter() - start
         settings = dataclasses.replace(self.cfg.eval, pnp_backend=pnp)
         with seeded(derive_seed(seed, 0xA91), self.device):  # a sampling model stays a function of the seed

@@ -104,7 +104,8 @@ def register_pairs(prepared: Path, checkpoint: str | None, n_pairs: int, pnp: st
         row: dict[str, Any] = {"split": ds.split, "scene": pair.scene, "image": pair.meta["files"]["image_file"],
                                "cloud": pair.meta["files"]["cloud_file"], "overlap": pair.overlap,
                                "correspondences": len(res.inliers), "inliers": int(res.num_inliers),
-                               "score": res.score, "success": res.success, "seconds": res.timings["total"]}
+                               "score": res.score, "success": res.success, "accepted": res.registered,
+                               "decision": res.reason, "seconds": res.timings["total"]}
         if res.success:
             rmse = M.registration_rmse(res.transform, T_gt, pair.cloud)
             row.update(rre_deg=M.relative_rotation_error(res.transform[:3, :3], T_gt[:3, :3]),
@@ -124,19 +125,21 @@ def fmt(x: float, digits: int) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     lines = [f"{'pair (scene/sequence/image -> cloud)':<52} {'overlap':>7} {'corr':>5} {'inl':>4} {'RRE deg':>8} "
-             f"{'RTE m':>7} {'RMSE m':>7}  ok"]
+             f"{'RTE m':>7} {'RMSE m':>7}  ok  accepted"]
     for r in rows:
         img = Path(r["image"])
         name = f"{img.parent.parent.name}/{img.parent.name}/{img.name.split('.')[0]} -> {Path(r['cloud']).stem}"
         lines.append(f"{name[:52]:<52} {r['overlap']:>7.2f} {r['correspondences']:>5} {r['inliers']:>4} "
                      f"{fmt(r['rre_deg'], 2):>8} {fmt(r['rte_m'], 3):>7} {fmt(r['rmse_m'], 3):>7}  "
-                     f"{'yes' if r['registered'] else 'no'}")
+                     f"{'yes' if r['registered'] else 'no':<3} {'yes' if r['accepted'] else 'no'}")
     return "\n".join(lines)
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in rows if r["registered"]]
-    return {"pairs": len(rows), "registered": len(ok),
+    accepted = [r for r in rows if r["accepted"]]
+    return {"pairs": len(rows), "registered": len(ok), "accepted": len(accepted),
+            "accepted_right": sum(r["registered"] for r in accepted),
             "registration_recall": len(ok) / len(rows) if rows else 0.0,
             "median_rre_deg_registered": float(np.median([r["rre_deg"] for r in ok])) if ok else math.nan,
             "median_rte_m_registered": float(np.median([r["rte_m"] for r in ok])) if ok else math.nan,

@@ -19,7 +19,7 @@ from torch import nn
 from fsi2p import cli
 from fsi2p.api import (Registrator, RegistrationResult, cloud_scale_warning, map_pixels_back, model_image_size,
                        subsample_indices)
-from fsi2p.config import Config, DataConfig
+from fsi2p.config import Config, DataConfig, EvalConfig
 from fsi2p.data.collate import calibrate_neighbor_limits
 from fsi2p.data.io import save_npy, write_depth, write_image
 from fsi2p.engine.checkpoint import save_weights
@@ -34,8 +34,10 @@ IMAGE_SIZE = (96, 128)
 VOXEL = 0.05
 
 
-def toy_config(*, grayscale: bool = True, limits: bool = True, test_max_points: int | None = None) -> Config:
-    """Config of the toy model: 96x128 images, 5 cm voxels, limits calibrated on the toy cloud, loose thresholds."""
+def toy_config(*, grayscale: bool = True, limits: bool = True, test_max_points: int | None = None,
+               min_inliers: int = 0) -> Config:
+    """Config of the toy model: 96x128 images, 5 cm voxels, limits calibrated on the toy cloud, loose thresholds
+    (a registration decision that accepts any pose PnP finds with ``min_inliers``)."""
     model = toy_model_config()
     model.matching.coarse_threshold = 4.0  # feature distance <= 4: every mutual pair (random weights)
     model.matching.fine_threshold = -1.0
@@ -43,7 +45,9 @@ def toy_config(*, grayscale: bool = True, limits: bool = True, test_max_points: 
     lim = calibrate_neighbor_limits([toy_pair().cloud], voxel_size=VOXEL) if limits else None
     data = DataConfig(image_size=IMAGE_SIZE, voxel_size=VOXEL, neighbor_limits=lim, grayscale=grayscale,
                       test_max_points=test_max_points)
-    return Config(name="toy", data=data, model=model)
+    rule = EvalConfig(min_inliers=min_inliers, min_inlier_ratio=0.0, min_match_score=-1.0, min_depth_agreement=0.0,
+                      min_inliers_without_depth=min_inliers)
+    return Config(name="toy", data=data, model=model, eval=rule)
 
 
 def make_checkpoint(path: Path, **kwargs) -> Path:

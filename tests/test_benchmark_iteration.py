@@ -19,8 +19,8 @@ def test_spec_names_a_config_and_its_overrides():
 
 def test_train_throughput_splits_variants_and_reads_windows(tmp_path):
     mod = load_benchmark("train_throughput")
-    assert mod.split_variant("data.worker_nice=10 OMP_NUM_THREADS=1 train.compile=true") == (
-        ["data.worker_nice=10", "train.compile=true"], {"OMP_NUM_THREADS": "1"})
+    assert mod.split_variant("data.num_workers=2 OMP_NUM_THREADS=1 train.amp=bf16") == (
+        ["data.num_workers=2", "train.amp=bf16"], {"OMP_NUM_THREADS": "1"})
     assert mod.split_variant("") == ([], {})
     metrics = tmp_path / "metrics.csv"
     metrics.write_text("split,step,epoch,lr,sec_per_iter,loss\ntrain,20,1,1e-4,2.5,3.0\ntrain,40,1,1e-4,1.0,2.9\n"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import yaml
@@ -90,12 +91,12 @@ def test_unknown_override_key_names_it_and_close_matches(override, words):
     ("data.augment=maybe", ["data.augment", "bool"]),
     ("train.grad_accumulation=0", ["train.grad_accumulation", "> 0"]),
     ("data.neighbor_limits=[1,2]", ["data.neighbor_limits", "4 values"]),
-    ("model.backbone.image_in_channels=3", ["image_in_channels", "grayscale"]),
-    ("model.loss.fine.cluster_size=0", ["model.loss.fine.cluster_size", "1..model.loss.fine.max_samples"]),
-    ("model.loss.fine.cluster_size=257", ["model.loss.fine.cluster_size", "(256)"]),
+    ("model.backbone.image_in_channels=3", ["image_in_channels follows data.grayscale"]),
+    ("model.loss.fine.cluster_size=4", ["model.loss.fine.cluster_size", "removed"]),
+    ("data.aspect_augment=0.2", ["data.aspect_augment", "removed"]),
     ("train.lr", ["key.sub=value"]),
     ("data.color_augment=1.5", ["data.color_augment", "[0, 1]"]),
-    ("data.aspect_augment=1.0", ["data.aspect_augment", "[0, 1)"]),
+    ("eval.min_inlier_ratio=2", ["eval.min_inlier_ratio", "[0, 1]"]),
 ])
 def test_bad_override_values_raise_naming_the_key(override, words):
     with pytest.raises(FsI2PError) as exc:
@@ -166,3 +167,44 @@ def test_yaml_boolean_words_reach_literal_fields_as_words(tmp_path):
     assert load_config(path).train.amp == "off"
     with pytest.raises(FsI2PError, match="expected one of"):
         apply_overrides(load_config("baseline-cpu-small"), ["train.amp=yes"])  # a boolean word that is no choice
+
+
+def test_base_yaml_spells_out_every_key_of_the_schema_at_its_default():
+    import yaml
+
+    from fsi2p.config import config_dir
+
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
+    written = flat(yaml.safe_load((config_dir() / "base.yaml").read_text()))
+    schema = flat(config_to_dict(Config()))
+    for d in (written, schema):
+        d.pop("name")
+    assert sorted(written) == sorted(schema)
+    assert {k: v for k, v in written.items() if (v or []) != (schema[k] or [])} == {}
+
+
+def test_old_checkpoints_load_their_removed_and_derived_keys_dropped():
+    """Every shipped model and the committed older unseen-rooms weights still load; a removed training-only key is
+    dropped whatever its value, a removed key that would change what stored weights compute is refused."""
+    from fsi2p.engine import checkpoint as ckpt
+
+    root = Path(__file__).resolve().parents[1]
+    for path in ("fsi2p/assets/demo.safetensors", "fsi2p/assets/tum-desk.safetensors",
+                 "docs/lab/weights/unseen-rooms.safetensors"):
+        cfg = ckpt.read_config(root / path)
+        assert cfg.model.backbone.image_in_channels == (1 if cfg.data.grayscale else 3)
+    old = config_to_dict(Config())
+    old["data"].update(zoom_augment=0.3, worker_nice=10)
+    old["train"].update(lr_multipliers=[["interaction", 10.0]], anneal_iterations=500, compile=True)
+    old["model"]["backbone"]["image_in_channels"] = 1
+    cfg = config_from_dict(old)
+    assert "zoom_augment" not in config_to_dict(cfg)["data"]
+    old["model"]["matching"]["fine_window"] = 0.5
+    with pytest.raises(FsI2PError, match=r"model.matching.fine_window=0.5: this option was removed"):
+        config_from_dict(old)
+

@@ -9,7 +9,7 @@ import pytest
 
 from fsi2p.data.collate import CollateConfig, collate
 from fsi2p.data.correspondences import gt_correspondences, gt_correspondences_ref
-from fsi2p.data.dataset import PairDataset, augment_pair, color_jitter, parse_frame_id, random_zoom_crop
+from fsi2p.data.dataset import PairDataset, augment_pair, color_jitter, parse_frame_id
 from fsi2p.data.io import save_npy, save_pickle, write_depth, write_image
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import back_project, project, scale_intrinsics
@@ -177,62 +177,6 @@ def test_augmentation_keeps_projection_and_is_deterministic(tmp_path: Path) -> N
     a = PairDataset(tmp_path, "train", max_points=300, augment=True, seed=9)[1]
     b = PairDataset(tmp_path, "train", max_points=300, augment=True, seed=9)[1]
     np.testing.assert_array_equal(a.cloud, b.cloud)
-
-
-def test_zoom_crop_keeps_projection_and_enlarges_surfaces(tmp_path: Path) -> None:
-    image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    depth, cloud, T = plane_scene()
-    img2, dep2, K2 = random_zoom_crop(image, depth, K, 0.4, np.random.default_rng(5))
-    h, w = dep2.shape
-    assert 0.6 * H - 1 <= h < H and abs(h / w - H / W) < 0.03 and img2.shape[:2] == (h, w)
-    # a cloud point lands on the same image content: crop pixel + corner = full-image pixel
-    cam = apply(T, cloud.astype(np.float64))
-    full, crop = project(cam, K), project(cam, K2)
-    corner = np.array([K[0, 2] - K2[0, 2], K[1, 2] - K2[1, 2]])
-    np.testing.assert_allclose(crop + corner, full, atol=1e-9)
-    x0, y0 = int(corner[0]), int(corner[1])
-    np.testing.assert_array_equal(img2, image[y0:y0 + h, x0:x0 + w])
-    # through the dataset: same stream as without zoom up to the crop, GT consistent with the cropped view
-    build_layout(tmp_path)
-    plain = PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W))[0]
-    zoomed = PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W), zoom=0.4)[0]
-    np.testing.assert_array_equal(zoomed.cloud, plain.cloud)
-    assert zoomed.image.shape == plain.image.shape and zoomed.K[0, 0] > plain.K[0, 0] * 1.0001
-    pts = apply(zoomed.transform, zoomed.cloud.astype(np.float64))[zoomed.corr_indices]
-    assert np.abs(project(pts, zoomed.K) - zoomed.corr_pixels).max() < 1.5
-    off = PairDataset(tmp_path, "train", augment=False, seed=3, image_size=(H, W), zoom=0.4)[0]
-    np.testing.assert_array_equal(off.K, PairDataset(tmp_path, "train", seed=3, image_size=(H, W))[0].K)
-    with pytest.raises(FsI2PError, match="zoom"):
-        PairDataset(tmp_path, "train", zoom=1.0)
-
-
-def test_aspect_crop_stretches_one_axis_and_keeps_the_ground_truth(tmp_path: Path) -> None:
-    """aspect > 0: one side of the crop is shortened, so after the resize fy / fx != 1 (both signs occur); the
-    stream of a zoom-only crop is untouched with aspect 0, and the GT correspondences follow the stretched view."""
-    image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    depth, cloud, T = plane_scene()
-    _, dep0, K0 = random_zoom_crop(image, depth, K, 0.4, np.random.default_rng(5))
-    _, dep1, K1 = random_zoom_crop(image, depth, K, 0.4, np.random.default_rng(5), aspect=0.0)
-    assert dep0.shape == dep1.shape and np.array_equal(K0, K1)
-    shapes = [random_zoom_crop(image, depth, K, 0.0, np.random.default_rng(s), aspect=0.5)[1].shape
-              for s in range(20)]
-    assert all(h == H or w == W for h, w in shapes)  # one side shortened, the other whole
-    assert any(h < H for h, _ in shapes) and any(w < W for _, w in shapes)
-    assert all(h >= 0.5 * H - 1 and w >= 0.5 * W - 1 for h, w in shapes)
-    build_layout(tmp_path)
-    plain = PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W))[0]
-    ratios = []
-    for seed in (3, 4, 5, 6):
-        pair = PairDataset(tmp_path, "train", augment=True, seed=seed, image_size=(H, W), aspect=0.5)[0]
-        assert pair.image.shape == plain.image.shape
-        ratios.append(pair.K[1, 1] / pair.K[0, 0])
-        pts = apply(pair.transform, pair.cloud.astype(np.float64))[pair.corr_indices]
-        assert len(pts) > 0 and np.abs(project(pts, pair.K) - pair.corr_pixels).max() < 1.5
-    np.testing.assert_array_equal(
-        PairDataset(tmp_path, "train", augment=True, seed=3, image_size=(H, W), aspect=0.5)[0].cloud, plain.cloud)
-    assert all(0.5 - 1e-3 <= q <= 2.0 + 1e-3 for q in ratios) and max(abs(q - 1.0) for q in ratios) > 1e-3
-    with pytest.raises(FsI2PError, match="aspect"):
-        PairDataset(tmp_path, "train", aspect=1.0)
 
 
 def test_color_jitter_changes_colour_not_geometry(tmp_path: Path) -> None:

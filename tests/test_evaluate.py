@@ -398,12 +398,11 @@ def test_matching_overrides_reach_the_model_and_nothing_else_does(toy, tmp_path)
     assert seen[0].transformer == load_config("base").model.transformer  # the rest is the checkpoint's
     settings = json.loads((tmp_path / "o" / "metrics.json").read_text())["settings"]
     assert settings["matching"]["fine_topk"] == 2 and settings["matching"]["num_correspondences"] == 96
-    argv[-2:] = ["model.patches.stride=1", "model.matching.fine_window=0.5"]  # inference-only too, and reported
+    argv[-2:] = ["model.patches.stride=1", "model.matching.fine_topk=1"]  # inference-only too, and reported
     assert main(argv, model_builder=capture) == 0
-    assert (seen[1].patches.stride, seen[1].matching.fine_window) == (1, 0.5)
-    assert seen[1].patches.coarse_size == seen[0].patches.coarse_size
+    assert seen[1].patches.stride == 1 and seen[1].patches.coarse_size == seen[0].patches.coarse_size
     settings = json.loads((tmp_path / "o" / "metrics.json").read_text())["settings"]
-    assert settings["matching"]["patch_stride"] == 1 and settings["matching"]["fine_window"] == 0.5
+    assert settings["matching"]["patch_stride"] == 1
 
 
 def test_failed_pnp_is_never_a_success_even_when_gt_is_identity(toy, tmp_path, monkeypatch) -> None:

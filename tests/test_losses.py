@@ -238,56 +238,10 @@ def test_fine_loss_sampling_uses_generator_without_replacement():
     assert full.item() == pytest.approx(_fine_direct(img_f, pcd_f, img_points, pts, pix, cpix, cidx)[0], rel=1e-12)
 
 
-def _brute_clusters(pix: torch.Tensor, seeds: torch.Tensor, k: int) -> set[int]:
-    """Each seed's k nearest correspondences in pixels (ties by lower index), written out with Python lists."""
-    out: set[int] = set()
-    for s in seeds.tolist():
-        d = [(float(((pix[j] - pix[s]) ** 2).sum()), j) for j in range(len(pix))]
-        out.update(j for _, j in sorted(d)[:k])
-    return out
 
 
-def test_sample_correspondences_clusters_match_brute_force_and_k1_is_the_reference_draw():
-    g = torch.Generator().manual_seed(3)
-    pix = torch.randint(0, 64, (300, 2), generator=g)
-    # k = 1: exactly randperm(C)[:max_samples] under the same generator state
-    got = L.sample_correspondences(pix, 40, 1, torch.Generator().manual_seed(7))
+def test_sample_correspondences_is_the_reference_draw():
+    # exactly randperm(C)[:max_samples] under the same generator state; under the cap: everything (None)
+    got = L.sample_correspondences(300, 40, torch.Generator().manual_seed(7))
     assert torch.equal(got, torch.randperm(300, generator=torch.Generator().manual_seed(7))[:40])
-    # k = 8: 5 seeds from the same draw, each with its 8 nearest (itself first); sorted, unique, <= 40
-    got = L.sample_correspondences(pix, 40, 8, torch.Generator().manual_seed(7))
-    seeds = torch.randperm(300, generator=torch.Generator().manual_seed(7))[:5]
-    assert set(got.tolist()) == _brute_clusters(pix, seeds, 8)
-    assert set(seeds.tolist()) <= set(got.tolist())
-    assert got.numel() <= 40 and torch.equal(got, torch.unique(got))
-    # under the cap: everything, whatever k
-    assert L.sample_correspondences(pix, 300, 8) is None
-
-
-def test_clustered_sampling_gives_rows_near_negatives():
-    """A GT correspondence every 2 px of a 192 x 256 image, 1024 rows sampled (the cpu-small recipe): the near misses
-    of a row (negatives 4.8-6.4 px away: just past the 12 px-at-640 radius at 256 px width) number 1.3 per row when
-    drawn uniformly and 7.3 with clusters of 32."""
-    vv, uu = torch.meshgrid(torch.arange(0, 192, 2), torch.arange(0, 256, 2), indexing="ij")
-    pix = torch.stack([uu.flatten(), vv.flatten()], 1)
-
-    def near_misses_per_row(k: int) -> float:
-        sel = L.sample_correspondences(pix, 1024, k, torch.Generator().manual_seed(0))
-        d = torch.cdist(pix[sel].float(), pix[sel].float())
-        return ((d > 4.8) & (d < 6.4)).sum(1).float().mean().item()
-
-    assert near_misses_per_row(1) == pytest.approx(1.29, abs=0.01)
-    assert near_misses_per_row(32) == pytest.approx(7.26, abs=0.01)
-
-
-def test_fine_loss_clusters_change_the_rows_but_k1_keeps_the_loss():
-    img_points, pts, pix, cpix, cidx, img_f, pcd_f = _sampled_scene()
-
-    def loss(k: int) -> float:
-        return L.fine_loss(img_f, pcd_f, cpix, cidx, img_points, pts, pix, max_samples=24, cluster_size=k,
-                           generator=torch.Generator().manual_seed(9))[0].item()
-
-    assert loss(1) == L.fine_loss(img_f, pcd_f, cpix, cidx, img_points, pts, pix, max_samples=24,
-                                  generator=torch.Generator().manual_seed(9))[0].item()
-    sel = L.sample_correspondences(cpix, 24, 6, torch.Generator().manual_seed(9))
-    want, _ = _fine_direct(img_f, pcd_f, img_points, pts, pix, cpix[sel], cidx[sel])
-    assert loss(6) == pytest.approx(want, rel=1e-12)
+    assert L.sample_correspondences(300, 300) is None

@@ -77,34 +77,3 @@ def test_losses_fall_on_one_pair(batch):
         opt.step()
     (c0, f0), (c1, f1) = history[0], history[-1]
     assert c1 < 0.8 * c0 and f1 < 0.8 * f0
-
-
-def test_fine_window_lets_matches_leave_their_patch(batch):
-    """fine_window 0 (the reference) keeps every fine match inside a matched image patch; grown windows let some
-    land outside, on the patches' stride lattice and inside the image, from the same coarse matches."""
-    torch.manual_seed(0)
-    cfg = toy_model_config()
-    cfg.matching.coarse_threshold, cfg.matching.fine_threshold = 4.0, -1.0  # random weights: every mutual pair
-    model = build_model(cfg).eval()
-    height, width = batch.image.shape[-2:]
-
-    def inside_matched_patch(out) -> torch.Tensor:
-        patches, flat = out["patches"], out["corr_pixel_indices"]
-        hit = torch.zeros(len(flat), dtype=torch.bool)
-        for level, idx in enumerate(patches.pixel_indices):
-            lo, hi = patches.offsets[level], patches.offsets[level + 1]
-            sel = out["coarse_img_idx"][(out["coarse_img_idx"] >= lo) & (out["coarse_img_idx"] < hi)] - lo
-            hit |= torch.isin(flat, idx[sel].reshape(-1))
-        return hit
-
-    with torch.no_grad():
-        ref = model(batch)
-        model.cfg.matching.fine_window = 1.0
-        grown = model(batch)
-    model.cfg.matching.fine_window = 0.0
-    assert torch.equal(ref["coarse_img_idx"], grown["coarse_img_idx"])
-    assert len(ref["corr_pixels"]) > 20 and bool(inside_matched_patch(ref).all())
-    assert not bool(inside_matched_patch(grown).all())
-    u, v = grown["corr_pixels"][:, 0], grown["corr_pixels"][:, 1]
-    assert bool(((u >= 0) & (u < width) & (v >= 0) & (v < height)).all())
-    assert bool((u % model.cfg.patches.stride == 0).all() and (v % model.cfg.patches.stride == 0).all())

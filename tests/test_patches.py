@@ -64,23 +64,6 @@ def test_patchify_exact_indices_tiny_image():
     assert P.patchify(4, 4, 2, 2, stride=1).tolist() == [[0, 1, 4, 5], [2, 3, 6, 7], [8, 9, 12, 13], [10, 11, 14, 15]]
 
 
-def test_patchify_margin_grows_windows_on_the_stride_lattice_clamped_at_the_border():
-    """margin 0 is the reference's patches; a margin of 2 px around 4x4 patches of an 8x12 image (stride 2) gives
-    8x8-pixel windows of the same lattice, whose pixels beyond the image move inside by whole strides."""
-    assert torch.equal(P.patchify(8, 12, 2, 3, stride=2, margin=0), P.patchify(8, 12, 2, 3, stride=2))
-    win = P.patchify(8, 12, 2, 3, stride=2, margin=2)
-    assert win.shape == (6, 16)
-    u, v = win % 12, win // 12
-    assert torch.all(u % 2 == 0) and torch.all(v % 2 == 0)
-    # patch (1, 1): its window's row 8 moves to 6
-    assert u[4].unique().tolist() == [2, 4, 6, 8] and v[4].unique().tolist() == [2, 4, 6]
-    assert u[0].unique().tolist() == [0, 2, 4] and v[0].unique().tolist() == [0, 2, 4]  # top-left: clamped both ways
-    patch = set(P.patchify(8, 12, 2, 3, stride=2)[4].tolist())
-    assert patch <= set(win[4].tolist())  # a window holds its patch
-    with pytest.raises(FsI2PError, match="margin"):
-        P.patchify(8, 12, 2, 3, margin=-1)
-
-
 def test_patchify_paper_sizes_and_errors():
     for (gh, gw), size in [((24, 32), 100), ((12, 16), 400), ((6, 8), 1600)]:
         idx = P.patchify(480, 640, gh, gw, stride=2)

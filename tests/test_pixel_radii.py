@@ -90,22 +90,6 @@ def test_learning_rate_schedules():
     assert learning_rate(it, 9, 0) == pytest.approx(1e-3)
     assert learning_rate(it, 150, 0) == pytest.approx(5e-4) and learning_rate(it, 250, 9) == pytest.approx(2.5e-4)
     assert np.isclose(learning_rate(cfg, 0, 3), 1e-4 * 0.95 ** 3)  # the reference's StepLR per epoch
-    # anneal: unchanged before the last N steps, then linearly to lr / N at the last step
-    an = dataclasses.replace(it, warmup_iterations=0, lr_step=10**6, max_iterations=1000, anneal_iterations=200)
-    assert learning_rate(an, 799, 0) == learning_rate(an, 0, 0) == pytest.approx(1e-3)
-    assert [learning_rate(an, s, 0) for s in (800, 900, 999)] == pytest.approx([1e-3, 5e-4, 5e-6])
-
-
-def test_anneal_needs_max_iterations_and_is_non_negative():
-    from fsi2p.config import apply_overrides, validate_config
-    from fsi2p.errors import FsI2PError
-
-    base = load_config("base")
-    with pytest.raises(FsI2PError, match="needs train.max_iterations"):
-        validate_config(apply_overrides(base, ["train.anneal_iterations=10"]))
-    with pytest.raises(FsI2PError, match="anneal_iterations must be >= 0"):
-        validate_config(apply_overrides(base, ["train.anneal_iterations=-1", "train.max_iterations=5"]))
-    validate_config(apply_overrides(base, ["train.anneal_iterations=10", "train.max_iterations=50"]))
 
 
 def test_old_flat_loss_keys_read_as_their_nested_names():

@@ -4,7 +4,6 @@ autocast give the eager fp32 losses (exactly, or to fp32 / bf16 tolerance)."""
 from __future__ import annotations
 
 import pickle
-import shutil
 
 import pytest
 import torch
@@ -42,39 +41,6 @@ def test_inference_batch_without_depth_gets_geometry_without_ground_truth():
     model = build_model(toy_model_config())
     batch = model.precompute(toy_batch(with_depth=False))
     assert batch.geometry.gt_patches is None and bool(batch.geometry.img_masks.all())
-
-
-def test_channels_last_keeps_losses_and_state_dict():
-    torch.manual_seed(0)
-    model = build_model(toy_model_config()).train()
-    keys = list(model.state_dict())
-    plain = _losses(model, toy_batch())
-    model.set_speed_options(channels_last=True)
-    fast = _losses(model, toy_batch())
-    assert list(model.state_dict()) == keys
-    for k in plain:
-        assert fast[k] == pytest.approx(plain[k], rel=1e-4, abs=1e-6), k
-
-
-@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="no C++ compiler for inductor")
-def test_compiled_model_gives_the_eager_losses_and_gradients():
-    torch.manual_seed(0)
-    model = build_model(toy_model_config()).train()
-    keys = list(model.state_dict())
-    batch = toy_batch()
-    torch.manual_seed(3)
-    loss = model.compute_loss(batch, model(batch))
-    loss["loss"].backward()
-    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
-    model.zero_grad(set_to_none=True)
-    model.set_speed_options(compile=True)
-    torch.manual_seed(3)
-    loss_c = model.compute_loss(batch, model(batch))
-    loss_c["loss"].backward()
-    assert list(model.state_dict()) == keys  # in-place compile: checkpoints keep their keys
-    assert float(loss_c["loss"]) == pytest.approx(float(loss["loss"]), rel=1e-4)
-    for n, g in grads.items():
-        assert torch.allclose(model.get_parameter(n).grad, g, rtol=1e-3, atol=1e-5), n
 
 
 @pytest.mark.parametrize("variant", ["baseline", "ablation-m7", "ablation-m7-fused"])

@@ -218,37 +218,6 @@ def test_resume_with_accumulation_in_process(tmp_path):
     assert [(r["loss"], r["lr"]) for r in a] == [(r["loss"], r["lr"]) for r in b]
 
 
-def test_lr_multipliers_scale_their_parameters_steps_and_resume_exactly(tmp_path):
-    """train.lr_multipliers=[[head, 10]]: Adam's first step moves every parameter by about lr (g / |g|), the head's
-    by 10 lr; metrics.csv logs the base lr; a run stopped at 2 and resumed to 4 equals a straight run; a prefix
-    that names no parameter is a one-line error."""
-    extra = {"train.lr_multipliers": "[[head,10]]", "train.lr": 1e-3}
-    cfg = toy_config(**extra, **{"train.max_iterations": 1})
-    seed_everything(cfg.train.seed)
-    start = tiny_model_deterministic(cfg.model).state_dict()
-    res = train(cfg, tmp_path / "one", data=toy_source(), model_builder=tiny_model_deterministic)
-    moved = {k: (v - start[k]).abs().max().item() for k, v in res.model.state_dict().items()}
-    assert moved["head.weight"] == pytest.approx(1e-2, rel=1e-3) and moved["head.bias"] == pytest.approx(1e-2, rel=1e-3)
-    assert moved["conv.weight"] == pytest.approx(1e-3, rel=1e-3) and moved["point.weight"] == pytest.approx(1e-3, rel=1e-3)
-    assert [r["lr"] for r in train_rows(tmp_path / "one")] == [1e-3]  # exactly: group 0 is the unscaled one
-
-    ref, run = tmp_path / "ref", tmp_path / "run"
-    train(toy_config(**extra, **{"train.max_iterations": 4}), ref, data=toy_source(), model_builder=tiny_model)
-    train(toy_config(**extra, **{"train.max_iterations": 2}), run, data=toy_source(), model_builder=tiny_model)
-    train(toy_config(**extra, **{"train.max_iterations": 4}), run, resume=True, data=toy_source(),
-          model_builder=tiny_model)
-    assert [(r["loss"], r["lr"]) for r in train_rows(ref)] == [(r["loss"], r["lr"]) for r in train_rows(run)]
-    wa = load_file(str(ref / "checkpoints" / "last" / "model.safetensors"))
-    wb = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    with pytest.raises(FsI2PError, match="no parameter name starts with 'haed'"):
-        train(toy_config(**{"train.lr_multipliers": "[[haed,10]]", "train.max_iterations": 1}), tmp_path / "typo",
-              data=toy_source(), model_builder=tiny_model)
-    assert not (tmp_path / "typo").exists()  # nothing written
-    with pytest.raises(FsI2PError, match="factor > 0"):
-        toy_config(**{"train.lr_multipliers": "[[head,0]]"})
-
-
 def test_max_minutes_stops_on_the_clock_and_resume_continues_exactly(tmp_path, monkeypatch):
     """train.max_minutes: with a clock that advances one minute per reading, a 2.5-minute budget stops after step
     3 (mid-epoch), saves last with its data position, and --resume without a budget ends where a straight run does."""
@@ -517,6 +486,22 @@ def test_init_checkpoint_starts_a_fresh_run_from_given_weights(tmp_path):
               data=toy_source(), model_builder=tiny_model)
 
 
+def test_init_fine_tunes_under_the_config_stored_in_the_weights(tmp_path, capsys):
+    """``--init MODEL``: the stored config (here a seed and lr the caller never typed) plus the overrides, and the
+    weights as the start: what used to need a config written by hand."""
+    src = tmp_path / "src"
+    train(toy_config(**{"train.max_iterations": 2, "train.seed": 77, "train.lr": 3e-3}), src, data=toy_source(),
+          model_builder=tiny_model)
+    run = tmp_path / "tuned"
+    assert main(["--init", str(src), "--out", str(run), "--max-iterations", "1", "data.num_workers=0"],
+                data=toy_source(), model_builder=tiny_model) == 0
+    cfg = ckpt.read_config(run / "checkpoints" / "last")
+    assert (cfg.train.seed, cfg.train.lr, cfg.train.init_checkpoint) == (77, 3e-3, str(src))
+    assert main(["--init", str(src), "--config", "base", "--out", str(tmp_path / "x")], data=toy_source(),
+                model_builder=tiny_model) == 2
+    assert "--init takes the config stored in its weights" in capsys.readouterr().err
+
+
 def test_a_fine_tune_keeps_the_neighbour_limits_its_weights_were_trained_with(tmp_path):
     """init_checkpoint trained with limits [5, 6, 7, 8]: a fine-tune without data.neighbor_limits takes them (the
     toy data would calibrate [11, 12, 13, 14]); train.init_neighbor_limits=false calibrates; explicit limits win."""
@@ -577,7 +562,6 @@ if __name__ == "__main__":
     if mode == "ddp":
         raise SystemExit(_ddp_worker(rest[0]))
     raise SystemExit(f"unknown mode {mode}")
-
 
 
 def test_fork_continues_the_source_state_under_a_changed_config(tmp_path):
@@ -663,19 +647,19 @@ def test_weight_average_matches_its_reference_and_swaps_back():
 
 
 def test_weight_average_copies_the_policys_reward_baseline():
-    """DLAS's reward baseline (and V) are running statistics of training: the average copies them (an average would
-    start from the placeholder 0 and lag the live baseline), while the policy heads' weights are averaged."""
+    """DLAS's reward baseline is a running statistic of training: the average copies it (an average would start
+    from the placeholder 0 and lag the live baseline), while the policy heads' weights are averaged."""
     from fsi2p.engine.ema import WeightAverage, copied_keys, ema_reference
     from fsi2p.models.policy import DLAS
 
     torch.manual_seed(0)
-    policy = DLAS(8, num_levels=2, l_max=3, hidden=4, advantage_norm=True)
-    assert copied_keys(nn.ModuleDict({"policy": policy})) == {"policy.baseline", "policy.advantage_var"}
+    policy = DLAS(8, num_levels=2, l_max=3, hidden=4)
+    assert copied_keys(nn.ModuleDict({"policy": policy})) == {"policy.baseline"}
     avg = WeightAverage(policy, 0.9)
     history = [{k: v.clone() for k, v in policy.state_dict().items()}]
     for step in range(4):
         decision = policy(torch.randn(2, 32))
-        policy.loss(torch.tensor(1.0 + step), decision.log_prob, decision.entropy)  # moves the baseline and V
+        policy.loss(torch.tensor(1.0 + step), decision.log_prob)  # moves the baseline
         with torch.no_grad():
             for p in policy.parameters():
                 p.add_(torch.randn_like(p))
@@ -683,7 +667,6 @@ def test_weight_average_copies_the_policys_reward_baseline():
         history.append({k: v.clone() for k, v in policy.state_dict().items()})
     assert float(policy.baseline) > 0.1
     torch.testing.assert_close(avg.state["baseline"], policy.baseline, rtol=0, atol=0)
-    torch.testing.assert_close(avg.state["advantage_var"], policy.advantage_var, rtol=0, atol=0)
     want = ema_reference(history, 0.9, copied_keys(policy))
     for k, v in want.items():
         torch.testing.assert_close(avg.state[k], v, rtol=1e-6, atol=1e-6)

@@ -105,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"[demo] registration recall {s['registered']}/{s['pairs']} (RMSE < 0.1 m); median over registered "
           f"pairs: RRE {fmt(s['median_rre_deg_registered'], 2)} deg, RTE {fmt(s['median_rte_m_registered'], 3)} m; "
           f"{s['median_seconds']:.2f} s per pair")
+    print(f"[demo] the registration decision accepted {s['accepted']} of {s['pairs']} pair(s) "
+          f"({s['accepted_right']} of them right); a pose it does not accept is not written by fsi2p register")
     files = {"demo.json": json_text({"checkpoint": reg.source, "config": reg.cfg.name, "pnp": args.pnp,
                                      "data": args.data or "synthetic", "split": args.split, "seed": args.seed,
                                      "protocol": None if args.data else args.protocol, "summary": s,

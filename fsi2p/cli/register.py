@@ -55,7 +55,7 @@ def _read_inputs(args: argparse.Namespace) -> tuple:
     depth = None
     if args.depth is not None:
         depth = read_depth(args.depth, depth_scale=args.depth_scale)
-        depth = check_depth(depth, image.shape[:2], name=str(args.depth))
+        depth = check_depth(depth, image.shape[:2], name=str(args.depth), scale_name="--depth-scale")
     T_gt = read_pose(args.gt_pose) if args.gt_pose is not None else None
     return image, K, cloud, depth, T_gt
 

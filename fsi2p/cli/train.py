@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start OUT as an exact continuation of the full checkpoint CKPT (a checkpoint or run "
                              "folder: weights, Adam state, RNG, data position) under CKPT's config plus the given "
                              "overrides: a side-by-side variant of a run from the same state")
+    parser.add_argument("--init", default=None, metavar="MODEL",
+                        help="fine-tune: start from these weights (a .safetensors file, checkpoint or run folder) "
+                             "under the config stored in them, with the overrides on top (a new run)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="stop after N optimizer steps in total (sets train.max_iterations)")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
@@ -92,9 +95,14 @@ def build_config(args: argparse.Namespace) -> Config:
             cfg = ckpt.read_config(last)
             if args.config:
                 sys.stderr.write(f"[fsi2p train] --resume: using the config stored in {last}; --config ignored\n")
+    extra = list(args.overrides)
+    if cfg is None and getattr(args, "init", None):
+        if args.config:
+            raise FsI2PError("--init takes the config stored in its weights; give overrides, not --config")
+        cfg = ckpt.read_config(ckpt.find_weights(args.init))
+        extra = [f"train.init_checkpoint={args.init}", *extra]
     if cfg is None:
         cfg = load_config(args.config or "base")
-    extra = list(args.overrides)
     if args.data is not None:
         extra.append(f"data.root={args.data}")
     if args.format is not None:

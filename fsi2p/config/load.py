@@ -14,9 +14,9 @@ from typing import Any
 
 import yaml
 
-from fsi2p.config.convert import (all_keys, coerce, config_from_dict, config_to_dict, dataclass_in, field_types,
-                                  is_union, unknown_key_message)
-from fsi2p.config.schema import LEGACY_KEYS, Config
+from fsi2p.config.convert import (all_keys, coerce, config_from_dict, config_to_dict, dataclass_in, derive,
+                                  field_types, is_union, unknown_key_message)
+from fsi2p.config.schema import DERIVED_KEYS, LEGACY_KEYS, REMOVED_KEYS, Config
 from fsi2p.config.validate import validate_config
 from fsi2p.errors import FsI2PError
 
@@ -179,6 +179,10 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
     for item in overrides:
         key, raw = _parse_override(item)
         key = LEGACY_KEYS.get(key, key)  # an old flat loss key names its new place
+        if key in DERIVED_KEYS:
+            raise FsI2PError(f"{key} follows {DERIVED_KEYS[key]}; set that instead")
+        if key in REMOVED_KEYS:
+            raise FsI2PError(f"{key}: this option was removed (it did not help; docs/lab/record.md has its results)")
         parts = key.split(".")
         obj: Any = cfg
         for i, part in enumerate(parts):
@@ -197,6 +201,7 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
         if dataclass_in(tp) is not None and isinstance(value, dict):
             value = config_from_dict(_deep_merge(config_to_dict(getattr(obj, leaf)), value), tp, prefix=f"{key}.")
         setattr(obj, leaf, coerce(value, tp, key))
+    derive(cfg)
     validate_config(cfg)
     return cfg
 

@@ -7,6 +7,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
+from fsi2p.reference import (DEPTH_LIMIT, MATCH_RADIUS_2D, MATCH_RADIUS_3D, PNP_CONFIDENCE, PNP_ITERATIONS,
+                             REFERENCE_WIDTH)
+
 # --------------------------------------------------------------------------------------------------------------------
 # Sections
 
@@ -21,29 +24,24 @@ class DataConfig:
     val_split: str | None = "val"  # None = no validation
     test_split: str = "test"
     image_size: tuple[int, int] | None = None  # (H, W) to resize to; None = native resolution
-    grayscale: bool = True  # the baseline's input; False = RGB (backbone.image_in_channels must be 3)
+    grayscale: bool = True  # the baseline's input; False = RGB (model.backbone.image_in_channels follows it)
     train_max_points: int | None = 30000  # random subset of the cloud during training
     test_max_points: int | None = None  # 7-Scenes: all points; RGB-D V2: 30000
     overlap_threshold: float | None = None  # keep pairs with overlap >= this (7-Scenes 0.5)
     augment: bool = True  # train split: small rigid transform about the centroid (<= 10.4 deg, ~5.8 cm) + 2.5 mm jitter
-    zoom_augment: float = 0.0  # train split, with augment: random zoom-in by a crop of side fraction U[1 - z, 1] (0 = off)
     color_augment: float = 0.0  # train split, with augment: strength in [0, 1] of a random hue/saturation/exposure change
-    aspect_augment: float = 0.0  # train split, with augment: crop height or width a further 1 - |r|, r ~ U[-a, a] (fy/fx varies)
     depth_scale: float = 1000.0  # raw depth units per metre
-    depth_limit: float = 6.0  # metres; farther depth is treated as invalid
+    depth_limit: float = DEPTH_LIMIT  # metres; farther depth is treated as invalid
     voxel_size: float = 0.025  # metres, stage-1 grid size (stage 0 is the raw cloud)
     num_stages: int = 4
     radius_factor: float = 2.5  # stage-0 neighbour radius = voxel_size * radius_factor
     neighbor_limits: list[int] | None = None  # per stage; None = calibrate on the train set, then stored here
-    gt_radius_2d: float = 8.0  # pixels at pixel_reference_width, ground-truth correspondence radius
+    gt_radius_2d: float = MATCH_RADIUS_2D  # pixels at pixel_reference_width, ground-truth correspondence radius
     # Every pixel radius (data.gt_radius_2d, model.loss.*_radius_2d, eval.reprojection_error) is given at this image
     # width and scaled by W / pixel_reference_width at the width the model runs at; null = used as given at any size.
-    pixel_reference_width: float | None = 640.0
-    gt_radius_3d: float = 0.0375  # metres
+    pixel_reference_width: float | None = float(REFERENCE_WIDTH)
+    gt_radius_3d: float = MATCH_RADIUS_3D  # metres
     num_workers: int = 8
-    # niceness added to the loader workers: on a machine with as many cores as compute threads they then run in
-    # the compute threads' idle gaps instead of preempting them (0 = as the main process)
-    worker_nice: int = 0
 
 
 @dataclass
@@ -52,7 +50,8 @@ class BackboneConfig:
 
     image_encoder: Literal["resnet", "dinov2"] = "resnet"
     dinov2_checkpoint: str | None = None  # local weights file for image_encoder=dinov2 (never downloaded)
-    image_in_channels: int = 1
+    # derived, never set: 1 for data.grayscale, 3 for RGB (filled in when a whole config is read or overridden)
+    image_in_channels: int = field(default=1, metadata={"derived": True})
     image_base_channels: int = 128
     image_out_channels: int = 128
     point_in_channels: int = 1
@@ -95,7 +94,6 @@ class MatchingConfig:
     fine_threshold: float = 0.75  # rescaled similarity 0.5 (cos + 1)
     # fine matching searches each matched image patch grown by this fraction of its side on every side (0 = the
     # reference: the patch itself), so a point whose true pixel lies just over the patch border can still reach it
-    fine_window: float = 0.0
 
 
 @dataclass
@@ -116,8 +114,8 @@ class CoarseLossConfig(CircleLossConfig):
 
     positive_overlap: float = 0.3
     negative_overlap: float = 0.2
-    radius_3d: float = 0.0375  # metres
-    radius_2d: float = 8.0  # pixels at data.pixel_reference_width
+    radius_3d: float = MATCH_RADIUS_3D  # metres
+    radius_2d: float = MATCH_RADIUS_2D  # pixels at data.pixel_reference_width
 
 
 @dataclass
@@ -125,14 +123,11 @@ class FineLossConfig(CircleLossConfig):
     """The pixel-point loss on sampled ground-truth correspondences (reference 4)."""
 
     scale: float = 24.0
-    positive_radius_3d: float = 0.0375
-    positive_radius_2d: float = 8.0  # pixels at data.pixel_reference_width
+    positive_radius_3d: float = MATCH_RADIUS_3D
+    positive_radius_2d: float = MATCH_RADIUS_2D  # pixels at data.pixel_reference_width
     negative_radius_3d: float = 0.1
     negative_radius_2d: float = 12.0  # pixels at data.pixel_reference_width
     max_samples: int = 256  # GT correspondences sampled per pair
-    # > 1 (ours): draw max_samples // cluster_size seeds, each with its cluster_size nearest GT correspondences (in
-    # pixels), so the loss sees near misses; 1 = the reference's uniform draw
-    cluster_size: int = 1
 
 
 @dataclass
@@ -156,6 +151,17 @@ def is_inference_key(key: str) -> bool:
     return key in INFERENCE_KEYS or (key.startswith(INFERENCE_PREFIXES) and key not in INFERENCE_PREFIXES)
 
 # Flat loss keys of configs written before the loss sections were nested: read as their new names.
+# Keys of earlier versions, dropped when an old config or checkpoint is read (what they did is recorded in
+# docs/lab/record.md). The value is the one that changed nothing; a file that set another one still loads where the
+# key only shaped training, and is refused where the stored weights would now compute something else.
+REMOVED_KEYS: dict[str, object] = {
+    "data.zoom_augment": 0.0, "data.aspect_augment": 0.0, "data.worker_nice": 0, "model.loss.fine.cluster_size": 1,
+    "model.policy.entropy_weight": 0.0, "train.anneal_iterations": 0, "train.lr_multipliers": [],
+    "train.compile": False, "train.channels_last": False,
+    "model.matching.fine_window": 0.0, "model.policy.advantage_norm": False}
+REMOVED_INFERENCE_KEYS = ("model.matching.fine_window", "model.policy.advantage_norm")
+DERIVED_KEYS = {"model.backbone.image_in_channels": "data.grayscale"}
+
 LEGACY_KEYS = {f"model.loss.{level}_{f.name}": f"model.loss.{level}.{f.name}"
                for level, section in (("coarse", CoarseLossConfig), ("fine", FineLossConfig))
                for f in dataclasses.fields(section)}
@@ -198,8 +204,6 @@ class PolicyConfig:
     reward_delta: float = 1e-6  # R = 1 / (L_i + delta)
     baseline_momentum: float = 0.9  # EMA baseline B <- m B + (1 - m) R (paper: epsilon = 1 - m)
     # Remedies for a policy that stays uniform or collapses (not in the paper; both off = the paper's loss):
-    entropy_weight: float = 0.0  # beta: L_r -= beta * sum_k H(pi_k), an exploration bonus
-    advantage_norm: bool = False  # divide R - B by the EMA of (R - B)^2's square root (reward scaling)
 
 
 @dataclass
@@ -224,16 +228,10 @@ class TrainConfig:
     max_minutes: float | None = None
     lr: float = 1e-4  # per process; DDP averages gradients, the LR is NOT scaled by the world size
     weight_decay: float = 1e-6
-    # ((name prefix, factor), ...): parameters whose name starts with the prefix train at lr x factor (first match
-    # wins), e.g. [[interaction, 10]] for modules added to a trained network; () = one group (the reference)
-    lr_multipliers: tuple[tuple[str, float], ...] = ()
     lr_step: int = 1  # decay step size, in epochs (lr_schedule=epoch) or optimizer steps (lr_schedule=iteration)
     lr_gamma: float = 0.95
     lr_schedule: Literal["epoch", "iteration"] = "epoch"  # epoch = the reference's StepLR; iteration = per step
     warmup_iterations: int = 0  # linear warm-up from lr / warmup_iterations over the first optimizer steps
-    # linear decay to zero over the last anneal_iterations steps before max_iterations (0: off); a fork of a
-    # run at step S with max_iterations=S+N, anneal_iterations=N anneals from where that run stands
-    anneal_iterations: int = 0
     init_checkpoint: str | None = None  # fine-tuning: a fresh run starts from these weights (ignored on --resume)
     # false: the model may have tensors init_checkpoint lacks (they keep their initialisation), e.g. FS-I2P started
     # from a trained baseline; every tensor of the file must still fit the model
@@ -251,7 +249,10 @@ class TrainConfig:
     log_every: int = 10  # optimizer steps per metrics.csv row (mean over the window)
     val_every: int = 1  # epochs
     max_val_pairs: int | None = None  # validate on the first N pairs only
-    checkpoint_every: int | None = None  # optimizer steps between checkpoints/last (epoch ends always save)
+    # checkpoints/last is saved every checkpoint_every optimizer steps or checkpoint_minutes minutes, whichever comes
+    # first (and at every epoch end), so a killed run loses at most that much; None turns either off
+    checkpoint_every: int | None = 500
+    checkpoint_minutes: float | None = 10.0
     keep_epoch_checkpoints: bool = True  # also keep checkpoints/epoch-N/
     keep_step_checkpoints: bool = False  # also keep each periodic and the final save as checkpoints/step-N/
     device: str = "auto"  # "auto" = cuda (LOCAL_RANK under torchrun) when available, else cpu
@@ -269,9 +270,7 @@ class TrainConfig:
     # the model's parameter-free per-batch work (patches, point partition, coarse ground truth) runs in the
     # data-loader workers after collate instead of on the compute threads; the same numbers either way
     precompute_geometry: bool = True
-    # speed switches that keep the computation (docs/performance.md has the measurements behind the defaults):
-    compile: bool = False  # torch.compile the fusion transformer (no faster on CPU: off)
-    channels_last: bool = False  # image backbone in channels-last memory layout
+    # a speed switch that keeps the computation (docs/performance.md has the measurements behind the default):
     amp: Literal["off", "bf16"] = "off"  # bf16 autocast of the forward (CUDA or CPU); losses stay fp32
 
 
@@ -280,20 +279,23 @@ class EvalConfig:
     """Evaluation protocol (reference 5)."""
 
     pnp_backend: Literal["opencv", "poselib", "usac"] = "opencv"
-    pnp_iterations: int = 50000
-    reprojection_error: float = 8.0  # pixels
-    confidence: float = 0.99
+    pnp_iterations: int = PNP_ITERATIONS
+    reprojection_error: float = MATCH_RADIUS_2D  # pixels at data.pixel_reference_width
+    confidence: float = PNP_CONFIDENCE
     repeats: int = 1  # PnP repeats per pair (RANSAC is random)
     seed: int = 0
     num_correspondences: int | None = None  # keep the top-N correspondences by score (None = all)
     inlier_radius: float = 0.05  # metres, IR threshold
     rmse_threshold: float = 0.1  # metres, RR threshold
-    # the registration decision (fsi2p.engine.inference.decide): a pose is trusted ("registered") with at least
-    # this many PnP inliers, this inlier ratio and this mean match score of its inliers; chosen on validation
-    # splits for a precision of >= 95 % (docs/results.md, "When is a pose right?")
-    min_inliers: int = 0
-    min_inlier_ratio: float = 0.0
-    min_match_score: float = -1.0  # the scores are cosines: -1 accepts any
+    # the registration decision (fsi2p.engine.inference.decide), chosen on validation splits for a precision of
+    # >= 95 % (benchmarks/results/decision/, docs/results.md "When is a pose right?"): always these PnP inliers,
+    # inlier ratio and mean inlier match score; with the image's depth, this share of the cloud on the measured depth
+    # (within inlier_radius: fsi2p.geometry.metrics.depth_agreement); without depth, this many inliers instead
+    min_inliers: int = 60
+    min_inlier_ratio: float = 0.3
+    min_match_score: float = 0.62
+    min_depth_agreement: float = 0.4
+    min_inliers_without_depth: int = 2500
 
 
 @dataclass

@@ -14,6 +14,7 @@ data:
   test_max_points: null     # 7-Scenes: all points; RGB-D V2: 30000
   overlap_threshold: null   # 7-Scenes: 0.5; RGB-D V2: null
   augment: true             # sec. 1.3: small rigid transform + jitter (train split only)
+  color_augment: 0.0        # ours: strength in [0, 1] of a random hue / saturation / exposure change (train split)
   depth_scale: 1000.0       # raw depth units per metre (PNG in mm)
   depth_limit: 6.0          # metres
   voxel_size: 0.025         # sec. 2: stage 0 = raw cloud, stages 1-3 at 0.05, 0.1, 0.2 m
@@ -28,7 +29,6 @@ model:
   backbone:                 # sec. 3.2-3.3
     image_encoder: resnet
     dinov2_checkpoint: null
-    image_in_channels: 1
     image_base_channels: 128
     image_out_channels: 128
     point_in_channels: 1
@@ -78,7 +78,6 @@ model:
       negative_radius_3d: 0.1
       negative_radius_2d: 12.0  # pixels at data.pixel_reference_width
       max_samples: 256
-      cluster_size: 1           # > 1 (ours): max_samples/cluster_size seeds, each with its nearest GT corrs (local negatives)
     reference_overlap_bug: false   # true = negatives read min_overlap, as the reference code does
   interaction:              # FS-I2P Focus-Sweep interaction; off = the 2D3D-MATR baseline
     enabled: false
@@ -97,6 +96,7 @@ model:
     mlp_ratio: 0.0
     heads: 4                # transformer / swin layer types only
     scan_backend: auto      # selective-scan backend (fsi2p.models.ssm)
+    identity_init: false    # ours: zero the last projection of every Sweep branch (start FS-I2P from a baseline)
   policy:                   # FS-I2P dynamic layer allocation (DLAS), actions {0..l_max}
     enabled: false
     l_max: 3
@@ -107,15 +107,16 @@ model:
 train:                      # sec. 6
   epochs: 20
   max_iterations: null      # optimizer steps; replaces epochs as the stopping rule when set
+  max_minutes: null         # wall-clock budget of one invocation; --resume continues exactly
   lr: 1.0e-4                # per process; not scaled with the DDP world size
   weight_decay: 1.0e-6
-  lr_multipliers: []        # [[name prefix, factor], ...]: those parameters train at lr x factor (first match wins)
   lr_step: 1                # StepLR, epochs
   lr_gamma: 0.95
   lr_schedule: epoch        # epoch = StepLR per epoch (reference) | iteration = lr_step counts optimizer steps
   warmup_iterations: 0
   init_checkpoint: null     # fine-tuning: start a fresh run from these weights (a run, checkpoint or .safetensors)
   init_neighbor_limits: true  # ... and its neighbour limits, when data.neighbor_limits is unset (false: calibrate)
+  init_strict: true         # false: the model may have tensors init_checkpoint lacks (they keep their init)
   grad_accumulation: 1
   grad_clip_norm: null
   ema_decay: null           # weight EMA per optimizer step (e.g. 0.998); checkpoints get ema.safetensors
@@ -124,7 +125,8 @@ train:                      # sec. 6
   log_every: 10
   val_every: 1
   max_val_pairs: null
-  checkpoint_every: null    # optimizer steps between checkpoints/last; epoch ends always save
+  checkpoint_every: 500     # optimizer steps between saves of checkpoints/last (or checkpoint_minutes, whichever
+  checkpoint_minutes: 10.0  # comes first; epoch ends always save); null turns either off
   keep_epoch_checkpoints: true
   keep_step_checkpoints: false  # also keep each checkpoint_every save (and the last one) as checkpoints/step-N
   device: auto
@@ -132,6 +134,8 @@ train:                      # sec. 6
   freeze: []                # fixed modules, e.g. [image_backbone, point_backbone] (no gradient, eval mode)
   feature_cache: null       # folder of the frozen backbones' outputs per pair (needs both backbones in freeze)
   cache_draws: 1            # augmentation draws stored per training pair; epoch e reads draw e mod cache_draws
+  precompute_geometry: true # the parameter-free per-batch work runs in the loader workers
+  amp: "off"                # or bf16 (autocast of the forward; CUDA or CPUs with native bf16)
 eval:                       # sec. 5
   pnp_backend: opencv
   pnp_iterations: 50000
@@ -142,3 +146,10 @@ eval:                       # sec. 5
   num_correspondences: null
   inlier_radius: 0.05
   rmse_threshold: 0.1
+  # the registration decision, chosen on validation (docs/results.md): always PnP inliers, inlier ratio and inlier
+  # match score; with the image's depth, the share of the cloud on the measured depth; without, many more inliers
+  min_inliers: 60
+  min_inlier_ratio: 0.3
+  min_match_score: 0.62
+  min_depth_agreement: 0.4
+  min_inliers_without_depth: 2500

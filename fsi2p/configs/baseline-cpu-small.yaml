@@ -13,7 +13,6 @@ data:
   num_workers: 1
 model:
   backbone:
-    image_in_channels: 3
     image_base_channels: 32   # 1/8 map: 128 channels
     image_out_channels: 64
     point_init_channels: 32   # coarse: 512 channels

@@ -17,10 +17,8 @@ from typing import Any
 import numpy as np
 
 from fsi2p.errors import FsI2PError
+from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_2D, MATCH_RADIUS_3D
 
-GT_RADIUS_3D = 0.0375  # m, baseline r3d
-GT_RADIUS_2D = 8.0  # px, baseline r2d
-DEPTH_LIMIT = 6.0  # m, baseline depth_limit
 
 
 def depth_residuals(cloud: np.ndarray, T: np.ndarray, K: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float]:
@@ -59,7 +57,7 @@ def projection_depth_error(cloud: np.ndarray, T: np.ndarray, K: np.ndarray, dept
 
 
 def ground_truth_correspondences(cloud: np.ndarray, T: np.ndarray, K: np.ndarray, depth: np.ndarray,
-                                 radius_3d: float = GT_RADIUS_3D, radius_2d: float = GT_RADIUS_2D,
+                                 radius_3d: float = MATCH_RADIUS_3D, radius_2d: float = MATCH_RADIUS_2D,
                                  depth_limit: float = DEPTH_LIMIT, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Baseline-style GT matches: mutual 3D nearest neighbours between back-projected pixels and the cloud in the
     camera frame, kept when closer than ``radius_3d`` and the point projects within ``radius_2d`` px of its pixel.

@@ -58,10 +58,13 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
 
 
 def check_cloud(cloud: np.ndarray, name: str = "cloud") -> np.ndarray:
-    """Validate an (N, 3) cloud -> contiguous float32; FsI2PError when empty, mis-shaped or with NaN / inf rows."""
+    """Validate an (N, >= 3) cloud -> (N, 3) contiguous float32 (x, y, z: the first three columns, extra ones such as
+    intensity or colour dropped, as every file reader does); FsI2PError when empty, mis-shaped or with NaN / inf."""
     pts = np.asarray(cloud)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise FsI2PError(f"{name}: cloud must be an (N, 3) array, got shape {pts.shape}")
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise FsI2PError(f"{name}: cloud must be an (N, 3) array (x, y, z; extra columns are dropped), got shape "
+                         f"{pts.shape}")
+    pts = pts[:, :3]
     if pts.dtype.kind not in "fiu":
         raise FsI2PError(f"{name}: cloud must hold numbers, got dtype {pts.dtype}")
     if len(pts) == 0:
@@ -229,28 +232,37 @@ def read_pcd(path: str | os.PathLike) -> np.ndarray:
     if n == 0:
         raise FsI2PError(f"{p}: the cloud has no points")
     if mode == "ascii":
-        starts = np.cumsum([0] + counts[:-1])
-        cols = [int(starts[names.index(c)]) for c in "xyz"]
-        try:
-            body = data[m.end():].decode("ascii", errors="replace")
-            table = np.loadtxt(io.StringIO(body), dtype=np.float64, usecols=cols, ndmin=2, max_rows=n)
-        except ValueError as exc:
-            raise FsI2PError(f"{p}: bad PCD ascii data ({exc})") from None
-        if len(table) < n:
-            raise FsI2PError(f"{p}: PCD declares {n} points but has {len(table)} data lines")
-        return table.astype(np.float32)
+        return _pcd_ascii(p, data[m.end():], names, counts, n)
     if mode != "binary":
         raise FsI2PError(f"{p}: unknown PCD DATA mode {mode!r} (ascii, binary)")
+    return _pcd_binary(p, data, m.end(), names, sizes, types, counts, n)
+
+
+def _pcd_ascii(p: Path, body: bytes, names: list[str], counts: list[int], n: int) -> np.ndarray:
+    starts = np.cumsum([0] + counts[:-1])
+    cols = [int(starts[names.index(c)]) for c in "xyz"]
+    try:
+        table = np.loadtxt(io.StringIO(body.decode("ascii", errors="replace")), dtype=np.float64, usecols=cols,
+                           ndmin=2, max_rows=n)
+    except ValueError as exc:
+        raise FsI2PError(f"{p}: bad PCD ascii data ({exc})") from None
+    if len(table) < n:
+        raise FsI2PError(f"{p}: PCD declares {n} points but has {len(table)} data lines")
+    return table.astype(np.float32)
+
+
+def _pcd_binary(p: Path, data: bytes, offset: int, names: list[str], sizes: list[int], types: list[str],
+                counts: list[int], n: int) -> np.ndarray:
     kinds = {"F": "f", "I": "i", "U": "u"}
     try:
         dtype = np.dtype([(f"{name}__{i}", f"<{kinds[t]}{s}", (c,) if c > 1 else ())
                           for i, (name, s, t, c) in enumerate(zip(names, sizes, types, counts))])
     except (KeyError, TypeError):
         raise FsI2PError(f"{p}: unsupported PCD field types {types} / sizes {sizes}") from None
-    need = m.end() + n * dtype.itemsize
+    need = offset + n * dtype.itemsize
     if len(data) < need:
         raise FsI2PError(f"{p}: PCD is truncated ({len(data)} bytes, the header promises {need})")
-    table = np.frombuffer(data, dtype=dtype, count=n, offset=m.end())
+    table = np.frombuffer(data, dtype=dtype, count=n, offset=offset)
     return np.stack([table[f"{c}__{names.index(c)}"].astype(np.float32) for c in "xyz"], axis=1)
 
 

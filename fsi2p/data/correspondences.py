@@ -18,10 +18,12 @@ from scipy.spatial import cKDTree
 
 from fsi2p.geometry.camera import back_project, project
 from fsi2p.geometry.se3 import apply
+from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_2D, MATCH_RADIUS_3D
 
 
-def gt_correspondences(depth: np.ndarray, cloud: np.ndarray, K: np.ndarray, T: np.ndarray, r2d: float = 8.0,
-                       r3d: float = 0.0375, depth_limit: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+def gt_correspondences(depth: np.ndarray, cloud: np.ndarray, K: np.ndarray, T: np.ndarray,
+                       r2d: float = MATCH_RADIUS_2D, r3d: float = MATCH_RADIUS_3D,
+                       depth_limit: float = DEPTH_LIMIT) -> tuple[np.ndarray, np.ndarray]:
     """Mutual-nearest GT correspondences.
 
     depth: (H, W) metres (0 = invalid; > depth_limit ignored). cloud: (N, 3) in its own frame. K: (3, 3) for depth's
@@ -71,8 +73,9 @@ def gt_correspondences(depth: np.ndarray, cloud: np.ndarray, K: np.ndarray, T: n
     return pixels[keep][order], idx[keep][order].astype(np.int64)
 
 
-def gt_correspondences_ref(depth: np.ndarray, cloud: np.ndarray, K: np.ndarray, T: np.ndarray, r2d: float = 8.0,
-                           r3d: float = 0.0375, depth_limit: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+def gt_correspondences_ref(depth: np.ndarray, cloud: np.ndarray, K: np.ndarray, T: np.ndarray,
+                           r2d: float = MATCH_RADIUS_2D, r3d: float = MATCH_RADIUS_3D,
+                           depth_limit: float = DEPTH_LIMIT) -> tuple[np.ndarray, np.ndarray]:
     """Brute-force reference of :func:`gt_correspondences` (full distance matrix; toy sizes only)."""
     cam, valid = back_project(np.asarray(depth, dtype=np.float32), K, depth_limit=depth_limit)
     vv, uu = np.nonzero(valid)

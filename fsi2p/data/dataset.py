@@ -28,6 +28,7 @@ from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import REFERENCE_WIDTH, pixel_scale, scale_intrinsics, scaled_radius
 from fsi2p.geometry.se3 import apply, inverse, is_rigid, make_transform, random_small_transform
 from fsi2p.records import Pair
+from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_2D, MATCH_RADIUS_3D
 
 DEFAULT_SEED = 7351  # the baseline's training seed
 JITTER = 0.005  # full width of the uniform point jitter (±2.5 mm), as the baseline
@@ -82,23 +83,16 @@ class PairDataset:
     overlap_threshold: keep pairs with ``overlap >= threshold`` (None = all). depth_scale: depth PNG units per metre.
     r2d: ground-truth pixel radius given at ``pixel_reference_width`` (scaled to the image's width; None: as is).
     seed: base of the per-item random stream (seed, epoch, index); :meth:`set_epoch` changes the epoch.
-    zoom: with ``augment``, a random zoom-in before the resize (0 = off): a window whose sides are a fraction
-    u ~ U[1 - zoom, 1] of the view's (aspect kept), at a uniform position, is cropped (K shifted) and resized like the
-    whole view, so surfaces appear up to 1 / (1 - zoom) times larger; the GT correspondences follow the crop.
     color: with ``augment``, the strength in [0, 1] of a random photometric change of the image (0 = off; see
     :func:`color_jitter`); the geometry and every other draw are those of a run without it.
-    aspect: with ``augment``, a random change of the aspect (0 = off): with r ~ U[-aspect, aspect], the crop's height
-    (r < 0) or width (r > 0) is a further fraction 1 - |r|, so the resize stretches the view vertically or
-    horizontally by up to 1 / (1 - aspect) and its fy / fx changes with it (K follows exactly). Why: a model that
-    has learned an image-row prior (where a surface should appear) cannot use it (docs/results.md, "r147 alone to
-    4000 steps": piloted once, no gain).
     """
 
     def __init__(self, root: str | os.PathLike, split: str, *, image_size: tuple[int, int] | None = None,
                  max_points: int | None = None, augment: bool = False, overlap_threshold: float | None = None,
-                 depth_scale: float = 1000.0, seed: int = DEFAULT_SEED, r2d: float = 8.0, r3d: float = 0.0375,
-                 depth_limit: float = 6.0, pixel_reference_width: float | None = REFERENCE_WIDTH,
-                 zoom: float = 0.0, color: float = 0.0, aspect: float = 0.0) -> None:
+                 depth_scale: float = 1000.0, seed: int = DEFAULT_SEED, r2d: float = MATCH_RADIUS_2D,
+                 r3d: float = MATCH_RADIUS_3D,
+                 depth_limit: float = DEPTH_LIMIT, pixel_reference_width: float | None = REFERENCE_WIDTH,
+                 color: float = 0.0) -> None:
         self.root = Path(root)
         self.data_dir = self.root / "data"
         self.split = split
@@ -111,12 +105,6 @@ class PairDataset:
         self.image_size = image_size
         self.max_points = max_points
         self.augment = augment
-        if not 0.0 <= zoom < 1.0:
-            raise FsI2PError(f"zoom must be in [0, 1), got {zoom}")
-        self.zoom = float(zoom)
-        if not 0.0 <= aspect < 1.0:
-            raise FsI2PError(f"aspect must be in [0, 1), got {aspect}")
-        self.aspect = float(aspect)
         if not 0.0 <= color <= 1.0:
             raise FsI2PError(f"color must be in [0, 1], got {color}")
         self.color = float(color)
@@ -181,8 +169,6 @@ class PairDataset:
             cloud = cloud[rng.permutation(len(cloud))[: self.max_points]]
         if self.augment:
             cloud, T = augment_pair(cloud, T, rng)
-            if self.zoom > 0 or self.aspect > 0:  # drawn last: the draws above are those of a run without them
-                image, depth, K = random_zoom_crop(image, depth, K, self.zoom, rng, aspect=self.aspect)
         image, depth, K = self._resize(image, depth, K)
         if self.augment and self.color > 0:  # drawn after every other draw, on the resized (smaller) image
             image = color_jitter(image, self.color, rng)
@@ -221,29 +207,6 @@ def resize_view(image: np.ndarray, depth: np.ndarray | None, K: np.ndarray, size
         # off by half a pixel. Nearest keeps depth edges from blending foreground and background.
         depth = cv2.resize(depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
     return image, depth, scale_intrinsics(K, new_w / w, new_h / h)
-
-
-def random_zoom_crop(image: np.ndarray, depth: np.ndarray, K: np.ndarray, zoom: float, rng: np.random.Generator,
-                     aspect: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Crop a random window of side fraction u ~ U[1 - zoom, 1] (integer pixels, uniform position).
-
-    The aspect is kept, unless ``aspect`` > 0: then r ~ U[-aspect, aspect] is drawn (only then, so runs without it
-    keep their stream) and the height (r < 0) or the width (r > 0) fraction is further multiplied by 1 - |r|.
-    image (H, W, 3), depth (H, W), K (3, 3) -> the window's image, depth and K (principal point shifted by the
-    window's corner; focal lengths unchanged). The later resize to the model's size makes it a zoom-in, and with
-    ``aspect`` a stretch along one axis (fy / fx multiplied by 1 / (1 - |r|) or by 1 - |r|).
-    """
-    h, w = depth.shape
-    u = 1.0 - zoom * float(rng.random())
-    r = float(rng.uniform(-aspect, aspect)) if aspect > 0 else 0.0
-    ch = max(1, int(round(h * u * (1.0 + min(r, 0.0)))))
-    cw = max(1, int(round(w * u * (1.0 - max(r, 0.0)))))
-    y0 = int(rng.integers(0, h - ch + 1))
-    x0 = int(rng.integers(0, w - cw + 1))
-    K = K.copy()
-    K[0, 2] -= x0
-    K[1, 2] -= y0
-    return image[y0:y0 + ch, x0:x0 + cw], depth[y0:y0 + ch, x0:x0 + cw], K
 
 
 def color_jitter(image: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:

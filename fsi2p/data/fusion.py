@@ -15,15 +15,16 @@ from scipy.spatial import cKDTree
 
 from fsi2p.geometry.camera import back_project
 from fsi2p.geometry.se3 import apply, inverse
+from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_3D
 
 # Voxel keys are packed into one int64: 21 bits per axis (±1,048,576 voxels, ±26 km at 2.5 cm).
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _KEY_MASK = (1 << _KEY_BITS) - 1
 
-OVERLAP_RADIUS = 0.0375  # m, the baseline's 3D matching radius (r3d)
+OVERLAP_RADIUS = MATCH_RADIUS_3D  # m, the baseline's 3D matching radius (r3d)
 OVERLAP_STRIDE = 4  # pixel grid step used to sample the image's depth for the overlap
-MAX_DEPTH = 6.0  # m, the baseline's depth_limit
+MAX_DEPTH = DEPTH_LIMIT  # m, the baseline's depth_limit
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:

@@ -33,6 +33,7 @@ import numpy as np
 from fsi2p.errors import FsI2PError
 from fsi2p.data.raw import SPLITS, RawFrame, RawSequence, note, scan_7scenes, scan_rgbdv2
 from fsi2p.geometry.camera import validate_intrinsics
+from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_3D
 
 FORMATS = ("7scenes", "rgbdv2")
 DEFAULT_MIN_OVERLAP = {"7scenes": 0.5, "rgbdv2": 0.3}  # the paper's thresholds
@@ -104,7 +105,8 @@ def make_fragment_jobs(seq: RawSequence, out: Path, frames_per_fragment: int, re
 
 
 def _fragment_key(job: FragmentJob, raw_root: Path) -> str:
-    """Hash of every input that changes the fragment's files: settings, frame files, poses."""
+    """Hash of every input that changes the fragment's files: settings, frame files (names, sizes and modification
+    times: a replaced image rebuilds its fragment), poses."""
 
     def rel(p: Path) -> str:
         try:
@@ -114,8 +116,61 @@ def _fragment_key(job: FragmentJob, raw_root: Path) -> str:
 
     blob = {"version": FUSION_VERSION, "voxel_size": job.voxel_size, "max_depth": job.max_depth,
             "depth_scale": job.depth_scale, "K": np.round(job.K, 9).tolist(), "reference": job.reference,
-            "frames": [[rel(f.depth), rel(f.color), np.round(f.pose, 9).tolist()] for f in job.frames]}
+            "frames": [[rel(f.depth), rel(f.color), np.round(f.pose, 9).tolist(), file_stamp(f.depth),
+                        file_stamp(f.color)] for f in job.frames]}
     return hashlib.sha1(json.dumps(blob, sort_keys=True).encode()).hexdigest()
+
+
+def file_stamp(path: Path) -> list[int]:
+    """[size in bytes, modification time in ns] of a file."""
+    st = path.stat()
+    return [int(st.st_size), int(st.st_mtime_ns)]
+
+
+SOURCE_FILE = "source.json"  # in STATE_DIR, written first: the raw folder and format the output belongs to
+LAYOUT = ("data", "metadata", STATE_DIR, "prepare.json")  # what prepare writes into --out
+
+
+def claim_output(out: Path, raw: Path, fmt: str, overwrite: bool) -> bool:
+    """Check that ``out`` may receive this preparation; returns whether it starts empty (then a failed run removes
+    what it wrote). An earlier (or interrupted) preparation of the same ``--raw`` and format is continued: its
+    fragments are reused where their inputs did not change. Anything else in ``out`` (another dataset, other
+    files) is refused unless ``overwrite``, which removes the earlier layout (data/, metadata/, .fragments/,
+    prepare.json) and keeps every other file."""
+    if out.exists() and not out.is_dir():
+        raise FsI2PError(f"--out {out}: exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return True
+    earlier = None
+    for path, read in ((out / STATE_DIR / SOURCE_FILE, lambda d: d),  # prepare.json: preparations from before it
+                       (out / "prepare.json", lambda d: {"raw": os.path.realpath(d["arguments"]["raw"]),
+                                                         "format": d["format"]})):
+        try:
+            earlier = read(json.loads(path.read_text()))
+            break
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    same = earlier is not None and earlier.get("format") == fmt and earlier.get("raw") == os.path.realpath(raw)
+    if same:
+        return False
+    if not overwrite:
+        what = (f"a dataset prepared from {earlier.get('raw')} ({earlier.get('format')})" if earlier
+                else "files that are not a preparation of this --raw")
+        raise FsI2PError(f"--out {out}: holds {what}; pass --overwrite to replace it or choose another --out")
+    remove_layout(out)
+    return True
+
+
+def remove_layout(out: Path) -> None:
+    """Delete what prepare writes into ``out`` (and ``out`` itself when nothing else is left)."""
+    for name in LAYOUT:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
 
 
 def fragment_is_done(job: FragmentJob) -> dict[str, Any] | None:
@@ -281,20 +336,36 @@ def _group_pairs(seqs: list[RawSequence], jobs_by_seq: list[list[FragmentJob]], 
 
 def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per_fragment: int = 25,
             min_overlap: float | None = None, voxel_size: float = 0.025, depth_scale: float = 1000.0,
-            max_depth: float = 6.0, reference: str = "middle", overlap_radius: float = 0.0375,
+            max_depth: float = DEPTH_LIMIT, reference: str = "middle", overlap_radius: float = MATCH_RADIUS_3D,
             overlap_stride: int = 4, scenes: Iterable[str] | None = None, splits: str | None = None,
-            workers: int = 1, verbose: bool = True) -> dict[str, Any]:
+            workers: int = 1, verbose: bool = True, overwrite: bool = False) -> dict[str, Any]:
     """Build the 2D3D-MATR layout under ``out`` from a raw dataset (see module docstring): check -> scan -> fuse
     fragments -> overlaps and pairs -> metadata + ``prepare.json``. Returns that summary. Raises FsI2PError on bad
-    input before writing any metadata."""
+    input before writing any metadata; ``out`` is claimed by :func:`claim_output` (``overwrite``), and a run that
+    started on an empty ``out`` and fails leaves nothing behind."""
+    raw_p, out_p = Path(raw), Path(out)
+    thr = check_prepare_arguments(fmt, raw_p, out_p, frames_per_fragment, min_overlap, voxel_size, depth_scale,
+                                  max_depth, reference, overlap_radius, overlap_stride, splits)
+    fresh = claim_output(out_p, raw_p, fmt, overwrite)
+    try:
+        return _prepare(fmt, raw_p, out_p, thr, frames_per_fragment=frames_per_fragment, voxel_size=voxel_size,
+                        depth_scale=depth_scale, max_depth=max_depth, reference=reference,
+                        overlap_radius=overlap_radius, overlap_stride=overlap_stride, scenes=scenes, splits=splits,
+                        workers=workers, verbose=verbose)
+    except (Exception, KeyboardInterrupt):
+        if fresh:
+            remove_layout(out_p)
+        raise
+
+
+def _prepare(fmt: str, raw_p: Path, out_p: Path, thr: float, *, frames_per_fragment: int, voxel_size: float,
+             depth_scale: float, max_depth: float, reference: str, overlap_radius: float, overlap_stride: int,
+             scenes: Iterable[str] | None, splits: str | None, workers: int, verbose: bool) -> dict[str, Any]:
     from fsi2p import __version__
     from fsi2p.atomic import write_text
     from fsi2p.data.io import atomic_path, save_pickle
 
     t0 = time.perf_counter()
-    raw_p, out_p = Path(raw), Path(out)
-    thr = check_prepare_arguments(fmt, raw_p, out_p, frames_per_fragment, min_overlap, voxel_size, depth_scale,
-                                  max_depth, reference, overlap_radius, overlap_stride, splits)
     scene_list = list(scenes) if scenes is not None else None
     seqs = scan_7scenes(raw_p, scene_list) if fmt == "7scenes" else scan_rgbdv2(raw_p, scene_list, splits)
     jobs_by_seq = [make_fragment_jobs(s, out_p, frames_per_fragment, reference, voxel_size, max_depth, depth_scale,
@@ -306,6 +377,7 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
     if not all_jobs:
         raise FsI2PError(f"{raw_p}: no sequence has --frames-per-fragment {frames_per_fragment} frames")
 
+    write_text(out_p / STATE_DIR / SOURCE_FILE, json.dumps({"raw": os.path.realpath(raw_p), "format": fmt}) + "\n")
     for s in seqs:  # the dataset classes read K per scene folder
         with atomic_path(out_p / "data" / s.scene / "camera-intrinsics.txt") as tmp:
             np.savetxt(tmp, validate_intrinsics(s.K), fmt="%.10g")

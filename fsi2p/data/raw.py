@@ -1,5 +1,6 @@
 """The raw downloads' layouts, read: every sequence of a 7-Scenes-style or RGB-D Scenes V2 folder with its frames
-(colour, depth, camera->world pose), its intrinsics and its split. Poses are read and checked here; nothing is written."""
+(colour, depth, camera->world pose), its intrinsics and its split. Poses are read and checked here; nothing is
+written."""
 
 from __future__ import annotations
 
@@ -108,6 +109,7 @@ _SEQ_RE = re.compile(r"^seq-(\d+)$")
 
 
 _7S_DEPTH_RE = re.compile(r"^frame-(\d+)\.depth\.png$")
+_7S_COLOR_RE = re.compile(r"^(frame-\d+)\.color\.(?:png|jpg|jpeg)$")
 
 
 def _seq_dirs(folder: Path) -> list[Path]:
@@ -171,7 +173,17 @@ def _7scenes_frames(seq_dir: Path) -> list[RawFrame]:
             raise FsI2PError(f"{seq_dir / (stem + '.color.png')}: file not found (nor .color.jpg)")
         pose = nearest_rigid(read_pose(seq_dir / f"{stem}.pose.txt"))
         frames.append(RawFrame(int(m.group(1)), depth, color, pose))
+    _report_missing_depth(seq_dir, {f.color.name.split(".")[0] for f in frames}, _7S_COLOR_RE)
     return sorted(frames, key=lambda f: f.number)
+
+
+def _report_missing_depth(folder: Path, stems_with_depth: set[str], color_re: re.Pattern) -> None:
+    """A note naming the colour frames of ``folder`` that have no depth file (they take no part in any fragment)."""
+    lost = sorted(p.name for p in folder.iterdir()
+                  if (m := color_re.match(p.name)) and m.group(1) not in stems_with_depth)
+    if lost:
+        shown = ", ".join(lost[:3]) + (", ..." if len(lost) > 3 else "")
+        note(f"{folder}: {len(lost)} colour frame(s) without a depth file, left out ({shown})")
 
 
 def scan_7scenes(raw: Path, scenes: list[str] | None = None) -> list[RawSequence]:
@@ -210,6 +222,7 @@ _RGBD_SCENE_RE = re.compile(r"^scene_(\d+)$")
 
 
 _RGBD_DEPTH_RE = re.compile(r"^(\d+)-depth\.png$")
+_RGBD_COLOR_RE = re.compile(r"^(\d+)-color\.png$")
 
 
 def parse_splits(spec: str) -> dict[int, str]:
@@ -349,6 +362,7 @@ def scan_rgbdv2(raw: Path, scenes: list[str] | None = None, splits: str | None =
             if number >= len(poses):  # line k of XX.pose is frame k
                 raise FsI2PError(f"{pose_file}: has {len(poses)} poses but frame {depth.name} needs line {number + 1}")
             frames.append(RawFrame(number, depth, color, poses[number]))
+        _report_missing_depth(scene_dir, {f.color.name.split("-")[0] for f in frames}, _RGBD_COLOR_RE)
         if not frames:
             note(f"{scene_dir}: no NNNNN-depth.png files; skipped")
             continue

@@ -5,7 +5,6 @@ the set-up and checkpoints, a trainer with ``train_step`` / ``validate``)."""
 
 from __future__ import annotations
 
-import functools
 import os
 import shutil
 import sys
@@ -24,7 +23,7 @@ from fsi2p.engine.distributed import DistInfo, barrier, broadcast_ints, init_dis
 from fsi2p.engine.ema import WeightAverage
 from fsi2p.engine.logging import MetricsLogger
 from fsi2p.engine.resume import RESUME_MAY_CHANGE, merge_resumed_config
-from fsi2p.engine.schedule import parameter_groups
+from fsi2p.engine.schedule import trainable_parameters
 from fsi2p.engine.seeding import derive_seed, isolated_rng, seed_everything, worker_init_fn
 from fsi2p.engine.sources import DataSource, SeededDataset, Then, default_data_source, default_model_builder
 from fsi2p.errors import FsI2PError
@@ -134,7 +133,7 @@ class BaseTrainer:
         g.manual_seed(seed)
         workers = self.cfg.data.num_workers
         return DataLoader(dataset, batch_size=1, sampler=sampler, collate_fn=collate, num_workers=workers,
-                          worker_init_fn=functools.partial(worker_init_fn, nice=self.cfg.data.worker_nice),
+                          worker_init_fn=worker_init_fn,
                           generator=g, persistent_workers=False,
                           prefetch_factor=2 if workers > 0 else None)
 
@@ -207,8 +206,6 @@ class BaseTrainer:
         model = self.model_builder(self.cfg.model).to(self.device)
         if not hasattr(model, "compute_loss"):
             raise FsI2PError(f"{type(model).__name__} has no compute_loss(batch, outputs)")
-        if hasattr(model, "set_speed_options") and (tc.channels_last or tc.compile):
-            model.set_speed_options(channels_last=tc.channels_last, compile=tc.compile)
         self.core = model
         self.cache = None  # train.feature_cache, opened in fit
         if last is None and tc.init_checkpoint:
@@ -217,7 +214,7 @@ class BaseTrainer:
             if not hasattr(model, "freeze"):
                 raise FsI2PError(f"train.freeze: {type(model).__name__} has no freeze(names)")
             model.freeze(tc.freeze)
-        self.optimizer = torch.optim.Adam(parameter_groups(model, tc.lr_multipliers), lr=tc.lr,
+        self.optimizer = torch.optim.Adam(trainable_parameters(model), lr=tc.lr,
                                           weight_decay=tc.weight_decay)
         self.last_val: dict[str, float] = {}
         self.resumed = last is not None  # the lr needs no scheduler state: it is learning_rate(step, epoch)

@@ -430,6 +430,39 @@ def read_state(directory: str | os.PathLike) -> dict[str, Any]:
     return state
 
 
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise FsI2PError(f"{path}: unreadable, truncated or damaged ({exc})") from None
+
+
+def _step_of(folder: Path) -> int:
+    """The step of a checkpoint folder whose files all read (snapshots are hard links: a damaged file damages
+    every folder that shares it), or -1."""
+    try:
+        step = int(read_state(folder)["progress"].get("step", -1))
+        _load_tensors(folder / STATE_TENSORS_FILE)
+        load_weights(folder / MODEL_FILE)
+        return step
+    except (FsI2PError, AttributeError, TypeError, ValueError):
+        return -1
+
+
+def fallback_hint(damaged: Path) -> str:
+    """"; the latest other checkpoint ..." naming the newest complete ``step-N`` / ``epoch-N`` folder beside a
+    damaged checkpoint (and how to continue from it), or "" when there is none."""
+    root = damaged.parent
+    others = [p for p in root.iterdir() if p.is_dir() and p.name.startswith(("step-", "epoch-"))
+              and p.resolve() != damaged.resolve() and (p / MODEL_FILE).is_file()] if root.is_dir() else []
+    steps = sorted(((_step_of(p), p) for p in others), key=lambda x: x[0], reverse=True)
+    for step, folder in steps:
+        if step >= 0:
+            return (f"; the latest other checkpoint is {folder} (step {step}): continue from it with "
+                    f"`fsi2p train --fork {folder} --out NEW_RUN`, or copy it over {damaged}")
+    return "; no other checkpoint of this run was found"
+
+
 def load_checkpoint(directory: str | os.PathLike, model: nn.Module, *,
                     optimizer: torch.optim.Optimizer | None = None, scheduler: Any | None = None,
                     rank: int = 0, restore_rng: bool = True, device: torch.device | None = None
@@ -440,13 +473,16 @@ def load_checkpoint(directory: str | os.PathLike, model: nn.Module, *,
     ``rng_restored`` (False when no RNG file matched this rank, e.g. after changing the world size).
     """
     d = resolve_checkpoint(directory)
-    state = read_state(d)
-    weights, cfg = load_weights(d / MODEL_FILE)
+    try:
+        state = read_state(d)
+        weights, cfg = load_weights(d / MODEL_FILE)
+        tensors = _load_tensors(d / STATE_TENSORS_FILE) if optimizer is not None else {}
+    except FsI2PError as exc:
+        raise FsI2PError(f"{exc}{fallback_hint(d)}") from None
     load_model_state(model, weights, str(d / MODEL_FILE))
     if optimizer is not None:
         if "optimizer" not in state:
             raise FsI2PError(f"{d}: checkpoint has no optimizer state")
-        tensors = load_file(str(d / STATE_TENSORS_FILE), device="cpu")
         try:
             optimizer.load_state_dict(optimizer_from_flat(tensors, state["optimizer"], optimizer.state_dict()))
         except (ValueError, KeyError) as exc:

@@ -259,7 +259,8 @@ def decision_statistics(outcomes: list[Any], settings: Any) -> dict[str, Any]:
         values = [x[key] for x in per_repeat if x[key] is not None]
         return float(np.mean(values)) if values else None
 
-    rule = {k: getattr(settings, k) for k in ("min_inliers", "min_inlier_ratio", "min_match_score")}
+    rule = {k: getattr(settings, k) for k in ("min_inliers", "min_inlier_ratio", "min_match_score",
+                                              "min_depth_agreement", "min_inliers_without_depth")}
     return {"rule": rule, "num_pairs": len(outcomes), "repeats": per_repeat, "precision": mean_of("precision"),
             "recall": mean_of("recall"), "accepted_mean": mean_of("accepted"), "right_mean": mean_of("right")}
 
@@ -269,8 +270,9 @@ def decision_markdown(stats: dict[str, Any] | None) -> list[str]:
         return []
     rule = stats["rule"]
     return ["", f"Registration decision ({rule['min_inliers']} inliers, inlier ratio {rule['min_inlier_ratio']:g}, "
-                f"match score {rule['min_match_score']:g}): precision "
+                f"match score {rule['min_match_score']:g}, depth agreement {rule['min_depth_agreement']:g}): precision "
                 f"{fmt(stats['precision'], 100.0, 1)} %, recall {fmt(stats['recall'], 100.0, 1)} % "
-                f"({stats['accepted_mean']:.1f} of {stats['num_pairs']} pairs accepted, {stats['right_mean']:.1f} right, "
+                f"({stats['accepted_mean']:.1f} of {stats['num_pairs']} pairs accepted, "
+                f"{stats['right_mean']:.1f} right, "
                 f"mean over the RANSAC repeats)"]
 

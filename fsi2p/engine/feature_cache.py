@@ -42,8 +42,8 @@ from fsi2p.records import Batch
 CACHE_VERSION = 1
 DRAW_SEED = 0x5EED_CAC4E  # the draws' stream: not train.seed, so all seeds of a comparison share the entries
 _BATCH_TENSORS = ("image", "image_mean", "K", "depth", "transform", "corr_pixels", "corr_indices")
-_DATASET_SETTINGS = ("image_size", "max_points", "augment", "zoom", "color", "aspect", "depth_scale", "r2d", "r3d",
-                     "depth_limit", "pixel_reference_width", "overlap_threshold")
+_DATASET_SETTINGS = ("image_size", "max_points", "augment", "color", "depth_scale", "r2d", "r3d", "depth_limit",
+                     "pixel_reference_width", "overlap_threshold")
 
 
 def _digest(obj: Any) -> str:

@@ -14,9 +14,9 @@ least ``corr_pixels`` (M, 2) (u, v) pixels of the batch image, ``corr_scores`` (
 The pieces are public so the evaluator can run the model once and PnP several times:
 :func:`match` (:func:`run_model` -> :func:`select_matches`) -> :func:`solve` -> :func:`decide`.
 
-The decision (:func:`decide`): a pose is *registered* when PnP found one with at least ``eval.min_inliers``
-inliers, an inlier ratio of at least ``eval.min_inlier_ratio`` and a mean match score of its inliers of at least
-``eval.min_match_score``; the defaults were chosen on validation splits for a precision of 95 % or more
+The decision (:func:`decide`): a pose is *registered* when PnP found one with enough inliers, inlier ratio and
+inlier match score and, given the image's depth, it puts enough of the cloud on the measured surfaces; without depth
+it needs many more inliers. The default thresholds were chosen on validation splits for a precision of 95 % or more
 (docs/results.md, "When is a pose right?").
 Everything follows the model's device; nothing is hard-coded to CUDA.
 """
@@ -33,8 +33,10 @@ from torch import nn
 
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import scaled_radius
+from fsi2p.geometry.metrics import depth_agreement
 from fsi2p.geometry.pnp import PNP_BACKENDS, solve_pnp
 from fsi2p.records import Batch, Correspondences, Registration
+from fsi2p.reference import MATCH_RADIUS_2D, PNP_CONFIDENCE, PNP_ITERATIONS
 
 REQUIRED_OUTPUTS = ("corr_pixels", "corr_scores")
 POINT_OUTPUTS = ("corr_points", "corr_point_indices")  # either one
@@ -145,8 +147,9 @@ def select_correspondences(outputs: dict[str, Any], num_correspondences: int | N
     return select_matches(outputs, num_correspondences, cloud)[0]
 
 
-def solve_correspondences(corr: Correspondences, K: Any, *, pnp_backend: str = "opencv", iterations: int = 50000,
-                          reprojection_error: float = 8.0, confidence: float = 0.99,
+def solve_correspondences(corr: Correspondences, K: Any, *, pnp_backend: str = "opencv",
+                          iterations: int = PNP_ITERATIONS, reprojection_error: float = MATCH_RADIUS_2D,
+                          confidence: float = PNP_CONFIDENCE,
                           seed: int | None = 0) -> Registration:
     """PnP-RANSAC on ``corr`` (pixels used as given, (u, v)) with intrinsics ``K`` (3, 3) of the batch image.
 
@@ -190,26 +193,50 @@ class Decision:
     num_inliers: int = 0
     inlier_ratio: float = 0.0
     match_score: float = 0.0  # mean model score of the inlier matches
+    depth_agreement: float | None = None  # geometry.metrics.depth_agreement of the pose (None without depth)
 
 
-def decide(reg: Registration, corr: Correspondences, settings: Any) -> Decision:
-    """The registration decision (module docstring) for ``reg`` on ``corr`` under ``settings`` (``eval.*``)."""
+def decide(reg: Registration, corr: Correspondences, settings: Any, *, cloud: Any = None, depth: Any = None,
+           K: Any = None) -> Decision:
+    """The registration decision (module docstring) for ``reg`` on ``corr`` under ``settings`` (``eval.*``).
+
+    Always: ``eval.min_inliers`` PnP inliers, an inlier ratio of ``eval.min_inlier_ratio`` and a mean inlier match
+    score of ``eval.min_match_score``. With the image's ``depth`` (H, W) metres, the ``cloud`` (N, 3) the model saw
+    and ``K`` of that image, the pose must also put ``eval.min_depth_agreement`` of the cloud on the measured
+    surfaces (:func:`fsi2p.geometry.metrics.depth_agreement`, within ``eval.inlier_radius``); without depth it
+    needs ``eval.min_inliers_without_depth`` inliers instead (match statistics alone hardly tell a right pose from
+    a near miss)."""
     n, m = int(reg.num_inliers), len(corr)
     ratio = n / m if m else 0.0
     inl = np.asarray(reg.inliers, dtype=bool)
     score = float(np.mean(corr.scores[inl])) if n else 0.0
-    seen = {"num_inliers": n, "inlier_ratio": ratio, "match_score": score}
+    agree = None
+    if reg.success and depth is not None and cloud is not None:
+        agree = depth_agreement(reg.transform, _as_array(cloud), _as_array(depth).reshape(_as_array(depth).shape[-2:]),
+                                _as_array(K), settings.inlier_radius)
+    seen = {"num_inliers": n, "inlier_ratio": ratio, "match_score": score, "depth_agreement": agree}
     if not reg.success:
         return Decision(False, f"PnP-RANSAC found no pose ({m} correspondences)", **seen)
     checks = [(n >= settings.min_inliers, f"{n} inliers, fewer than {settings.min_inliers}"),
-              (ratio >= settings.min_inlier_ratio,
-               f"inlier ratio {ratio:.2f} below {settings.min_inlier_ratio:.2f}"),
+              (ratio >= settings.min_inlier_ratio, f"inlier ratio {ratio:.2f} below {settings.min_inlier_ratio:.2f}"),
               (score >= settings.min_match_score,
                f"mean inlier match score {score:.2f} below {settings.min_match_score:.2f}")]
+    if agree is not None:  # the depth tells right poses from near misses better than any match statistic
+        checks.append((agree >= settings.min_depth_agreement, f"only {agree:.0%} of the cloud on the measured depth "
+                                                               f"(needs {settings.min_depth_agreement:.0%})"))
+    else:
+        checks.append((n >= settings.min_inliers_without_depth,
+                       f"{n} inliers: without the image's depth to check the pose against, only "
+                       f"{settings.min_inliers_without_depth} or more are trusted (give --depth)"))
     failed = [why for ok, why in checks if not ok]
     if failed:
         return Decision(False, "; ".join(failed), **seen)
-    return Decision(True, f"{n} inliers ({ratio:.0%} of {m}), mean inlier match score {score:.2f}", **seen)
+    fit = "" if agree is None else f", {agree:.0%} of the cloud on the measured depth"
+    return Decision(True, f"{n} inliers ({ratio:.0%} of {m}), mean inlier match score {score:.2f}{fit}", **seen)
+
+
+def _as_array(x: Any) -> np.ndarray:
+    return np.asarray(_to_numpy(x), dtype=np.float64)
 
 
 @dataclass
@@ -245,4 +272,5 @@ def infer(model: nn.Module, batch: Batch, settings: Any, *, seed: int | None = 0
     reg = solve(corr, batch.K, settings, getattr(batch, "pixel_scale", 1.0), seed)
     reg.timings["model"] = t_model
     reg.timings["total"] = time.perf_counter() - start
-    return Inference(corr, rows, reg, decide(reg, corr, settings), outputs)
+    decision = decide(reg, corr, settings, cloud=batch.points[0], depth=batch.depth, K=batch.K)
+    return Inference(corr, rows, reg, decision, outputs)

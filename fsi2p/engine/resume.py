@@ -16,7 +16,8 @@ from fsi2p.engine.sources import default_model_builder
 
 
 RESUME_MAY_CHANGE = ("train.epochs", "train.max_iterations", "train.max_minutes", "train.log_every", "train.val_every",
-                     "train.checkpoint_every", "train.max_val_pairs", "train.keep_epoch_checkpoints",
+                     "train.checkpoint_every", "train.checkpoint_minutes", "train.max_val_pairs",
+                     "train.keep_epoch_checkpoints",
                      "train.keep_step_checkpoints", "train.device",
                      "data.num_workers", "data.root")
 

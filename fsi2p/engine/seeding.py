@@ -8,7 +8,6 @@ checkpoints store per rank."""
 from __future__ import annotations
 
 import contextlib
-import os
 import random
 from typing import Iterator
 
@@ -88,11 +87,8 @@ class RngStream:
             set_rng_states(outside, self.cuda_index)
 
 
-def worker_init_fn(worker_id: int, nice: int = 0) -> None:
-    """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does); ``nice`` is
-    added to the worker's niceness (``data.worker_nice``)."""
+def worker_init_fn(worker_id: int) -> None:
+    """DataLoader workers: numpy/python RNGs from torch's per-worker seed (as the reference does)."""
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
-    if nice > 0 and hasattr(os, "nice"):
-        os.nice(nice)

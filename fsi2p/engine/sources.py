@@ -104,7 +104,7 @@ def default_dataset(cfg: Config, split: str) -> Dataset | None:
                        augment=d.augment and is_train, overlap_threshold=d.overlap_threshold,
                        depth_scale=d.depth_scale, seed=cfg.train.seed, r2d=d.gt_radius_2d, r3d=d.gt_radius_3d,
                        depth_limit=d.depth_limit, pixel_reference_width=d.pixel_reference_width,
-                       zoom=d.zoom_augment, color=d.color_augment, aspect=d.aspect_augment)
+                       color=d.color_augment)
 
 
 def default_collate(cfg: Config, split: str) -> Callable[[list], Any]:

@@ -1,4 +1,5 @@
-"""Trainer: Adam with a per-epoch or per-step decaying lr, epochs or iterations, validation, gradient accumulation, DDP, exact resume.
+"""Trainer: Adam with a per-epoch or per-step decaying lr, epochs or iterations, validation, gradient accumulation,
+DDP, exact resume.
 
 ``fsi2p train`` (:mod:`fsi2p.cli.train`) builds the config and calls :func:`train`. Data come from a
 :class:`fsi2p.engine.sources.DataSource`; seeding is :mod:`fsi2p.engine.seeding`; the lr of a step is
@@ -169,6 +170,7 @@ class Trainer(BaseTrainer):
                   + (f"{tc.max_iterations} steps" if tc.max_iterations is not None else f"{tc.epochs} epochs"))
         self.window = _Window()
         self._clock_start, self._time_up = _now(), False
+        self._last_save = self._clock_start
         done = self._finished(pos)
         model.train()
         while not done:
@@ -190,15 +192,27 @@ class Trainer(BaseTrainer):
             return pos.step >= tc.max_iterations
         return pos.epoch >= tc.epochs
 
-    def _check_clock(self, step: int) -> None:
-        """Latch ``train.max_minutes`` once per optimizer step; rank 0's clock decides, so DDP ranks stop together."""
+    def _check_clock(self, step: int, now: float) -> None:
+        """Latch ``train.max_minutes`` once per optimizer step (``now`` = the step's clock reading); rank 0's clock
+        decides, so DDP ranks stop together."""
         budget = self.cfg.train.max_minutes
         if budget is None or self._time_up:
             return
-        up = int(_now() - self._clock_start >= 60.0 * budget)
+        up = int(now - self._clock_start >= 60.0 * budget)
         self._time_up = bool(broadcast_ints([up] if self.dist.is_main else None, 1, self.dist)[0])
         if self._time_up:
             self.info(f"train.max_minutes={budget:g} reached at step {step}: saving checkpoints/last")
+
+    def _save_due(self, pos: Position, now: float) -> bool:
+        """A periodic save now: every ``checkpoint_every`` steps or ``checkpoint_minutes`` since the last save
+        (rank 0's clock decides, so DDP ranks save together)."""
+        tc = self.cfg.train
+        if tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0:
+            return True
+        if tc.checkpoint_minutes is None:
+            return False
+        due = int(now - self._last_save >= 60.0 * tc.checkpoint_minutes)
+        return bool(broadcast_ints([due] if self.dist.is_main else None, 1, self.dist)[0])
 
     def train_epoch(self, train_ds: SeededDataset, pos: Position) -> bool:
         """Train from ``pos`` to the end of its epoch, or to ``max_iterations`` mid-epoch; returns True when done."""
@@ -223,7 +237,8 @@ class Trainer(BaseTrainer):
             self.optimizer_step(pos)
             self.window.add(group)
             group = {}
-            self._check_clock(pos.step)
+            now = _now()  # one clock reading per step (max_minutes and the timed saves)
+            self._check_clock(pos.step, now)
             if pos.step % tc.log_every == 0:
                 self._log_window(pos.step, pos.epoch)
             if pos.batch == n_total:
@@ -231,8 +246,9 @@ class Trainer(BaseTrainer):
             if self._finished(pos):
                 stopped = True
                 break
-            if tc.checkpoint_every is not None and pos.step % tc.checkpoint_every == 0:
+            if self._save_due(pos, now):
                 self._save(self._names(pos), self._progress(pos))
+                self._last_save = now
             self._after_step(pos.step)
         bar.close()
         done = self._finished(pos)
@@ -271,7 +287,7 @@ class Trainer(BaseTrainer):
             torch.nn.utils.clip_grad_norm_(self.core.parameters(), tc.grad_clip_norm)
         lr = learning_rate(tc, pos.step, pos.epoch)
         for group in self.optimizer.param_groups:
-            group["lr"] = lr * group.get("lr_scale", 1.0)
+            group["lr"] = lr
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         if self.ema is not None:
@@ -306,9 +322,9 @@ class Trainer(BaseTrainer):
         self.window = _Window()
 
     def _base_lr(self) -> float:
-        """The lr of the last step before ``train.lr_multipliers`` (what metrics.csv logs)."""
+        """The lr of the last step (what metrics.csv logs)."""
         group = self.optimizer.param_groups[0]
-        return float(group["lr"]) / group.get("lr_scale", 1.0)
+        return float(group["lr"])
 
     def _validate_and_log(self, step: int, epoch: int) -> dict[str, float]:
         if self.val_loader is None:

@@ -8,11 +8,16 @@ import numpy as np
 import torch
 
 from fsi2p.errors import FsI2PError
+from fsi2p.reference import REFERENCE_WIDTH  # px: the reference defines every pixel radius at 640x480
 
 
 def validate_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
-    """Return K as a (3, 3) float64 array or raise FsI2PError (wrong shape, non-finite, singular, bad focal)."""
-    K = np.asarray(K, dtype=np.float64)
+    """Return K as a (3, 3) float64 array or raise FsI2PError (not numbers, wrong shape, non-finite, singular, bad
+    focal lengths, skew)."""
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FsI2PError(f"{name} must be a 3x3 array of numbers, got {type(K).__name__} {str(K)[:40]!r}") from None
     if K.shape != (3, 3):
         raise FsI2PError(f"{name} must be 3x3, got shape {tuple(K.shape)}")
     if not np.all(np.isfinite(K)):
@@ -21,6 +26,9 @@ def validate_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
         raise FsI2PError(f"{name} is singular or has non-positive focal lengths (fx={K[0, 0]:g}, fy={K[1, 1]:g})")
     if not np.allclose(K[2], [0.0, 0.0, 1.0]):
         raise FsI2PError(f"{name} last row must be [0, 0, 1], got {K[2].tolist()}")
+    if abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or abs(K[1, 0]) > 1e-9 * abs(K[1, 1]):
+        raise FsI2PError(f"{name} has skew (K[0, 1] = {K[0, 1]:g}, K[1, 0] = {K[1, 0]:g}); fsi2p's pinhole model has "
+                         f"none: rectify the image (or set the skew to 0 if it is negligible)")
     return K
 
 
@@ -39,7 +47,6 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return K2
 
 
-REFERENCE_WIDTH = 640  # px: the reference defines every pixel radius at 640x480
 
 
 def pixel_scale(width: int, reference_width: float | None = REFERENCE_WIDTH) -> float:

@@ -97,6 +97,25 @@ def inlier_ratio(cloud_points: np.ndarray, camera_points: np.ndarray, T_gt: np.n
     return float(np.mean(mask)) if mask.size else 0.0
 
 
+def depth_agreement(T: np.ndarray, cloud: np.ndarray, depth: np.ndarray, K: np.ndarray, tolerance: float) -> float:
+    """How well the cloud seen through ``T`` (cloud -> camera) fits the image's depth: of the points that project
+    into the (H, W) ``depth`` map (metres, 0 = invalid) onto a valid pixel, the fraction whose z is within
+    ``tolerance`` metres of it (0.0 when none lands on valid depth). A pose check that needs no ground truth:
+    a right pose puts the cloud on the surfaces the depth map measured, a near miss a few centimetres off them."""
+    pts = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
+    cam = pts @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    cam = cam[cam[:, 2] > 1e-6]
+    h, w = depth.shape
+    u = np.round(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    measured = depth[v[inside], u[inside]]
+    valid = measured > 0
+    if not valid.any():
+        return 0.0
+    return float(np.mean(np.abs(measured[valid] - cam[inside, 2][valid]) < tolerance))
+
+
 def evaluate_pair(T_gt: np.ndarray, T_est: np.ndarray | None, cloud_points: np.ndarray,
                   camera_points: np.ndarray, eval_points: np.ndarray, *, scene: str = "",
                   median_depth: float | None = None, ir_threshold: float = IR_THRESHOLD,

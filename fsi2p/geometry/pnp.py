@@ -28,13 +28,15 @@ from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import validate_intrinsics
 from fsi2p.geometry.se3 import make_transform
 from fsi2p.records import Registration
+from fsi2p.reference import MATCH_RADIUS_2D, PNP_CONFIDENCE, PNP_ITERATIONS
 
 PNP_BACKENDS = ("opencv", "poselib", "usac")
 MIN_CORRESPONDENCES = 4  # OpenCV's P3P-RANSAC asserts at least 4 points; the reference skips PnP below 4.
 
 
 def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, backend: str = "opencv", *,
-              max_iterations: int = 50000, reprojection_error: float = 8.0, confidence: float = 0.99,
+              max_iterations: int = PNP_ITERATIONS, reprojection_error: float = MATCH_RADIUS_2D,
+              confidence: float = PNP_CONFIDENCE,
               seed: int | None = 0) -> Registration:
     """Estimate the cloud -> camera transform from matched pixels and cloud points with PnP-RANSAC.
 

@@ -15,6 +15,7 @@ from typing import Any
 
 from fsi2p.atomic import write_text
 from fsi2p.geometry import metrics
+from fsi2p.reference import MATCH_RADIUS_2D, PNP_CONFIDENCE, PNP_ITERATIONS
 
 # (row label, summary key, scale, decimals) for the main table.
 _MAIN_ROWS = (
@@ -47,8 +48,10 @@ def library_versions() -> dict[str, str | None]:
     return out
 
 
-def default_settings(*, pnp_backend: str = "opencv", max_iterations: int = 50000, reprojection_error: float = 8.0,
-                     confidence: float = 0.99, seed: int | None = 0, ir_threshold: float = metrics.IR_THRESHOLD,
+def default_settings(*, pnp_backend: str = "opencv", max_iterations: int = PNP_ITERATIONS,
+                     reprojection_error: float = MATCH_RADIUS_2D,
+                     confidence: float = PNP_CONFIDENCE, seed: int | None = 0,
+                     ir_threshold: float = metrics.IR_THRESHOLD,
                      fmr_threshold: float = metrics.FMR_THRESHOLD,
                      rr_threshold: float = metrics.RR_THRESHOLD, **extra: Any) -> dict[str, Any]:
     """The settings block of a report: PnP settings, metric thresholds and any ``extra`` entries."""

@@ -451,8 +451,7 @@ class HierarchicalInteraction(nn.Module):
 
             self.policy = DLAS(cfg.transformer.d_model, self.active_levels, pc.l_max, hidden=pc.hidden,
                                reward_delta=pc.reward_delta, baseline_momentum=pc.baseline_momentum,
-                               loss_weights=pc.reward_weights, entropy_weight=pc.entropy_weight,
-                               advantage_norm=pc.advantage_norm)
+                               loss_weights=pc.reward_weights)
 
     def forward(self, level_maps: list[Tensor], pcd_tokens: Tensor
                 ) -> tuple[list[Tensor], list[Tensor], dict[str, Tensor]]:
@@ -494,7 +493,7 @@ class HierarchicalInteraction(nn.Module):
         (k = 1 finest)."""
         if self.policy is None:
             return {"loss_total": matching_loss}
-        losses = self.policy.loss(matching_loss, out["policy_log_prob"], out["policy_entropy"])
+        losses = self.policy.loss(matching_loss, out["policy_log_prob"])
         losses["policy_entropy"] = out["policy_entropy"].detach()
         for k in range(self.num_levels):
             losses[f"depth_level{k + 1}"] = out["level_depths"][k].float()

@@ -14,6 +14,7 @@ from torch.nn import functional as F
 from fsi2p.config import CircleLossConfig, CoarseLossConfig, FineLossConfig
 from fsi2p.geometry.camera import scaled_radius
 from fsi2p.models.layers import unit_distance
+from fsi2p.reference import MATCH_RADIUS_2D, MATCH_RADIUS_3D
 
 
 def circle_loss(
@@ -150,28 +151,13 @@ def _pairwise_norm(x: Tensor, y: Tensor) -> Tensor:
     return torch.linalg.norm(x[:, None, :] - y[None, :, :], dim=-1)
 
 
-def sample_correspondences(corr_pixels: Tensor, max_samples: int, cluster_size: int = 1,
-                           generator: torch.Generator | None = None) -> Tensor | None:
-    """Indices of the GT correspondences the fine loss uses, or None to use all of them (C <= max_samples).
-
-    corr_pixels: (C, 2) (u, v). cluster_size k = 1: ``randperm(C)[:max_samples]`` (the reference's draw). k > 1:
-    ``S = max_samples // k`` seeds from the same ``randperm``; each seed brings its k nearest correspondences in
-    pixel distance (itself included, ties broken by index); returns the sorted union (<= max_samples indices).
-    The draw uses ``generator`` (its device) or the global CPU RNG, once either way.
-    """
-    num = corr_pixels.shape[0]
+def sample_correspondences(num: int, max_samples: int, generator: torch.Generator | None = None) -> Tensor | None:
+    """``randperm(num)[:max_samples]`` (the reference's draw of the GT correspondences the fine loss uses, on the
+    ``generator``'s device or the global CPU RNG), or None to use all of them (num <= max_samples)."""
     if num <= max_samples:
         return None
     gen_dev = generator.device if generator is not None else torch.device("cpu")
-    k = max(1, min(int(cluster_size), max_samples))
-    seeds = torch.randperm(num, generator=generator, device=gen_dev)[: max_samples // k].to(corr_pixels.device)
-    if k == 1:
-        return seeds
-    pix = corr_pixels.to(torch.float32)
-    d2 = ((pix[seeds, None, :] - pix[None, :, :]) ** 2).sum(-1)  # (S, C)
-    # stable ties: sort by (distance, index) so the seed itself (distance 0) and then lower indices come first
-    order = torch.sort(d2, dim=1, stable=True).indices[:, :k]
-    return torch.unique(order.flatten())
+    return torch.randperm(num, generator=generator, device=gen_dev)[:max_samples]
 
 
 def fine_loss(
@@ -186,10 +172,9 @@ def fine_loss(
     max_samples: int = 256,
     generator: torch.Generator | None = None,
     *,
-    cluster_size: int = 1,
-    pos_radius_3d: float = 0.0375,
+    pos_radius_3d: float = MATCH_RADIUS_3D,
     neg_radius_3d: float = 0.1,
-    pos_radius_2d: float = 8.0,
+    pos_radius_2d: float = MATCH_RADIUS_2D,
     neg_radius_2d: float = 12.0,
     pos_margin: float = 0.1,
     neg_margin: float = 1.4,
@@ -200,10 +185,7 @@ def fine_loss(
     """Fine circle loss on sampled GT pixel-point correspondences (as in 2D3D-MATR), and the feature-match recall.
 
     1. If there are more than ``max_samples`` GT correspondences, keep ``randperm(C, generator)[:max_samples]``
-       (without replacement; the generator's device is used for the draw). With ``cluster_size`` k > 1 (ours, off
-       in the reference): :func:`sample_correspondences` keeps ``max_samples // k`` random seeds and, around each,
-       its k nearest GT correspondences in pixels, so every row meets the near misses that fine matching's
-       patch-local competition (and IR at 5 cm) punishes; k = 1 is the reference's draw, bit for bit.
+       (without replacement; the generator's device is used for the draw).
     2. Rows: the sampled pixels (3D from ``img_points``, 2D the integer (u, v)); columns: their points (camera-frame
        3D, float GT projection).
     3. ``P = (d3 < 0.0375) & (d2 < 8)``, ``Q = (d3 > 0.1) | (d2 > 12)`` (exact distances).
@@ -230,7 +212,7 @@ def fine_loss(
     img_points = img_points.reshape(-1, 3)
     dev = img_feats_f.device
 
-    sel = sample_correspondences(corr_pixels, max_samples, cluster_size, generator)
+    sel = sample_correspondences(corr_pixels.shape[0], max_samples, generator)
     if sel is not None:
         sel = sel.to(dev)
         corr_pixels, corr_indices = corr_pixels[sel], corr_indices[sel]
@@ -251,24 +233,18 @@ def fine_loss(
         neg = (d3 > neg_radius_3d) | (d2 > neg_radius_2d)
     fdist = ((f_i**2).sum(-1, keepdim=True) + (f_p**2).sum(-1)[None, :] - 2.0 * (f_i @ f_p.T)).clamp(min=0.0)
 
-    loss = circle_loss(
-        fdist,
-        pos,
-        neg,
-        pos_margin=pos_margin,
-        neg_margin=neg_margin,
-        pos_optimal=pos_optimal,
-        neg_optimal=neg_optimal,
-        log_scale=log_scale,
-    )
-    with torch.no_grad():
-        if fdist.shape[0] == 0 or fdist.shape[1] == 0:
-            recall = fdist.new_zeros(())
-        else:
-            nn = fdist.argmin(dim=1)
-            hit = pos[torch.arange(pos.shape[0], device=pos.device), nn]
-            recall = hit.sum().to(fdist.dtype) / (pos.any(dim=1).sum().to(fdist.dtype) + 1e-12)
-    return loss, recall.detach()
+    loss = circle_loss(fdist, pos, neg, pos_margin=pos_margin, neg_margin=neg_margin, pos_optimal=pos_optimal,
+                       neg_optimal=neg_optimal, log_scale=log_scale)
+    return loss, feature_match_recall(fdist, pos)
+
+
+@torch.no_grad()
+def feature_match_recall(fdist: Tensor, pos: Tensor) -> Tensor:
+    """Rows whose nearest feature (first on ties) is a positive, over the rows with a positive; fdist, pos (M, N)."""
+    if fdist.shape[0] == 0 or fdist.shape[1] == 0:
+        return fdist.new_zeros(())
+    hit = pos[torch.arange(pos.shape[0], device=pos.device), fdist.argmin(dim=1)]
+    return (hit.sum().to(fdist.dtype) / (pos.any(dim=1).sum().to(fdist.dtype) + 1e-12)).detach()
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -309,7 +285,7 @@ class FineLoss:
                  ) -> tuple[Tensor, Tensor]:
         c = self.cfg
         return fine_loss(img_feats_f, pcd_feats_f, corr_pixels, corr_indices, img_points, pcd_points_cam, pcd_pixels,
-                         max_samples=c.max_samples, cluster_size=c.cluster_size,
+                         max_samples=c.max_samples,
                          pos_radius_3d=c.positive_radius_3d,
                          neg_radius_3d=c.negative_radius_3d,
                          pos_radius_2d=scaled_radius(c.positive_radius_2d, pixel_scale),

@@ -34,6 +34,7 @@ from fsi2p.models.patches import (apply_transform, gather_image_patches, node_co
                                   patchify, point_to_node_partition, render)
 from fsi2p.models.point_backbone import PointBackbone
 from fsi2p.models.transformer import FeaturePyramid, FusionModule, tokens_to_map
+from fsi2p.reference import DEPTH_LIMIT
 
 
 @dataclass
@@ -110,7 +111,7 @@ class BatchGeometry:
 class I2PModel(nn.Module):
     """Image-to-point-cloud matcher. ``forward(batch) -> dict``; ``compute_loss(batch, outputs) -> dict``."""
 
-    def __init__(self, cfg: ModelConfig, depth_limit: float = 6.0):
+    def __init__(self, cfg: ModelConfig, depth_limit: float = DEPTH_LIMIT):
         super().__init__()
         self.cfg = cfg
         self.depth_limit = depth_limit
@@ -130,27 +131,12 @@ class I2PModel(nn.Module):
         self.interaction = build_interaction(cfg, self.level_sizes)
         self.coarse_loss = self.precompute.coarse_loss
         self.fine_loss = FineLoss(cfg.loss.fine)
-        self.channels_last = False  # set_speed_options
         self.frozen: tuple[str, ...] = ()  # freeze()
         self.dino = None  # built last, so every other module's initialisation is the ResNet-only model's
         if b.image_encoder == "dinov2":
             from fsi2p.models.dinov2 import build_dinov2_encoder  # frozen ViT from local weights
 
             self.dino = build_dinov2_encoder(b, image_coarse)
-
-    def set_speed_options(self, channels_last: bool = False, compile: bool = False) -> None:
-        """Runtime-only switches; weights, state-dict keys and results stay the same (up to float rounding).
-
-        channels_last: the image backbone (and its input) in channels-last layout (oneDNN / cuDNN prefer it).
-        compile: ``torch.compile`` the fusion transformer (dynamic token count) in place (``nn.Module.compile``), so
-        checkpoints keep their keys. Not the image backbone: with torch 2.13's CPU inductor its compiled backward
-        returned wrong gradients for the FPN decoder (same loss; docs/performance.md), and it ran slower anyway.
-        """
-        self.channels_last = channels_last
-        if channels_last:
-            self.image_backbone.to(memory_format=torch.channels_last)
-        if compile:
-            self.fusion.compile(dynamic=True)
 
     def freeze(self, names: tuple[str, ...] | list[str]) -> None:
         """Fix the named top-level modules (``train.freeze``): no gradient, always in eval mode; their weights stay
@@ -177,8 +163,7 @@ class I2PModel(nn.Module):
         image = batch.image
         grad = torch.is_grad_enabled()
         with torch.set_grad_enabled(grad and "image_backbone" not in self.frozen):
-            img_maps = self.image_backbone(image.contiguous(memory_format=torch.channels_last)
-                                           if self.channels_last else image)
+            img_maps = self.image_backbone(image)
         dino = None
         if self.dino is not None:
             absolute = image if batch.image_mean is None else image + batch.image_mean.view(-1, 1, 1, 1)
@@ -257,13 +242,8 @@ class I2PModel(nn.Module):
         img_idx, pcd_idx, _ = coarse_matching_scores(out["similarity"], patches.node_masks, out["pcd_node_masks"],
                                                      m.num_correspondences, m.coarse_topk, m.coarse_threshold)
         pix_all, pt_all = [], []
-        height = out["img_feats_f"].shape[0] // width
         for level, idx in enumerate(patches.pixel_indices):
             lo, hi = patches.offsets[level], patches.offsets[level + 1]
-            if m.fine_window > 0:
-                gh, gw = self.level_sizes[level]
-                margin = round(m.fine_window * height / gh)
-                idx = patchify(height, width, gh, gw, self.cfg.patches.stride, device=idx.device, margin=margin)
             sel = (img_idx >= lo) & (img_idx < hi)
             if not bool(sel.any()):
                 continue
@@ -332,7 +312,7 @@ class GeometryPrecompute:
     :meth:`geometry` inside its forward; the trainer runs the same object in its data-loader worker after collate,
     so the compute threads never do this work. Picklable; holds only configs."""
 
-    def __init__(self, cfg: ModelConfig, depth_limit: float = 6.0) -> None:
+    def __init__(self, cfg: ModelConfig, depth_limit: float = DEPTH_LIMIT) -> None:
         self.cfg, self.depth_limit = cfg, depth_limit
         self.level_sizes = FeaturePyramid.level_sizes(tuple(cfg.patches.coarse_size), cfg.patches.num_levels)
         self.coarse_loss = CoarseLoss(cfg.loss.coarse, cfg.loss.reference_overlap_bug)  # its GT radii
@@ -396,6 +376,6 @@ class GeometryPrecompute:
             results.append((i + lo, j, ri, rp))
         return tuple(torch.cat([r[k] for r in results]) for k in range(4))  # type: ignore[return-value]
 
-def build_model(cfg: ModelConfig, depth_limit: float = 6.0) -> I2PModel:
+def build_model(cfg: ModelConfig, depth_limit: float = DEPTH_LIMIT) -> I2PModel:
     """The network for a model config (the trainer's and evaluator's single entry point)."""
     return I2PModel(cfg, depth_limit=depth_limit)

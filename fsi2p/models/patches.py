@@ -15,6 +15,7 @@ from torch import Tensor
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import pixel_grid  # noqa: F401 - the patch code's pixel coordinates
 from fsi2p.models.layers import DEFAULT_MAX_ELEMENTS
+from fsi2p.reference import MATCH_RADIUS_2D, MATCH_RADIUS_3D
 
 # Default number of elements one chunk of a dense distance tensor may hold (~64 MiB in float32).
 
@@ -150,26 +151,16 @@ def point_to_node_partition_ref(
 # ---------------------------------------------------------------------------------------------------------------------
 
 
-def _into_range(x: Tensor, n: int, stride: int) -> Tensor:
-    """Move indices outside [0, n) inside by whole strides (the nearest index of their lattice inside)."""
-    x = torch.where(x < 0, x + stride * torch.div(stride - 1 - x, stride, rounding_mode="floor"), x)
-    over = x - (n - 1)
-    return torch.where(over > 0, x - stride * torch.div(over + stride - 1, stride, rounding_mode="floor"), x)
-
-
-def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2, device=None,
-             margin: int = 0) -> Tensor:
+def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2, device=None) -> Tensor:
     """Flat pixel indices of a grid of image patches (as in 2D3D-MATR).
 
     The image is cut into ``grid_h x grid_w`` patches of ``(height/grid_h) x (width/grid_w)`` pixels; each patch keeps
     every ``stride``-th pixel in both directions starting at its top-left pixel, in row-major order. Patches are in
     row-major order over the grid. 480x640 with stride 2 gives 100 / 400 / 1600 pixels per patch for grids
-    24x32 / 12x16 / 6x8. ``margin`` > 0 grows every patch by that many pixels on each side (a fine-matching window,
-    not the reference's), on the same stride lattice; pixels beyond the image move inside by whole strides, so border
-    windows repeat pixels (a repeated pixel can match at most once: mutual top-k keeps one of equal rows).
+    24x32 / 12x16 / 6x8.
 
     Returns:
-        (grid_h * grid_w, P) long flat indices ``v * width + u``, P = ceil(ph/stride) * ceil(pw/stride) at margin 0.
+        (grid_h * grid_w, P) long flat indices ``v * width + u``, P = ceil(ph/stride) * ceil(pw/stride).
     """
     if grid_h <= 0 or grid_w <= 0 or stride <= 0:
         raise FsI2PError(f"patch grid {grid_h}x{grid_w} and stride {stride} must be positive")
@@ -178,14 +169,11 @@ def patchify(height: int, width: int, grid_h: int, grid_w: int, stride: int = 2,
             f"image size {height}x{width} (HxW) is not divisible by the patch grid {grid_h}x{grid_w}; "
             f"the height must be a multiple of {grid_h} and the width of {grid_w}"
         )
-    if margin < 0:
-        raise FsI2PError(f"patch margin {margin} must be >= 0")
     ph, pw = height // grid_h, width // grid_w
-    lo = -stride * (margin // stride)  # the window's pixels stay on the patches' stride lattice
-    rows = torch.arange(lo, ph + margin, stride, device=device)  # offsets inside a patch (window)
-    cols = torch.arange(lo, pw + margin, stride, device=device)
-    v = _into_range(torch.arange(grid_h, device=device)[:, None] * ph + rows[None, :], height, stride)  # (gh, r)
-    u = _into_range(torch.arange(grid_w, device=device)[:, None] * pw + cols[None, :], width, stride)  # (gw, c)
+    rows = torch.arange(0, ph, stride, device=device)  # offsets inside a patch
+    cols = torch.arange(0, pw, stride, device=device)
+    v = torch.arange(grid_h, device=device)[:, None] * ph + rows[None, :]  # (gh, r)
+    u = torch.arange(grid_w, device=device)[:, None] * pw + cols[None, :]  # (gw, c)
     flat = v[:, None, :, None] * width + u[None, :, None, :]  # (gh, gw, r, c)
     return flat.reshape(grid_h * grid_w, -1)
 
@@ -267,8 +255,8 @@ def node_correspondences(
     pcd_masks: Tensor,
     img_node_masks: Tensor,
     pcd_node_masks: Tensor,
-    r3d: float = 0.0375,
-    r2d: float = 8.0,
+    r3d: float = MATCH_RADIUS_3D,
+    r2d: float = MATCH_RADIUS_2D,
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Ground-truth patch correspondences by bilateral overlap, for one image level (as in 2D3D-MATR).
@@ -349,8 +337,8 @@ def node_correspondences_ref(
     pcd_masks: Tensor,
     img_node_masks: Tensor,
     pcd_node_masks: Tensor,
-    r3d: float = 0.0375,
-    r2d: float = 8.0,
+    r3d: float = MATCH_RADIUS_3D,
+    r2d: float = MATCH_RADIUS_2D,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Plain reference of :func:`node_correspondences`: a loop over all patch pairs with explicit differences."""
     m, n = img_points.shape[0], pcd_points.shape[0]

@@ -6,8 +6,6 @@
     reward        R = 1 / (L_i + δ)          (L_i = matching loss, detached)
     baseline      B <- m·B + (1 - m)·R       (EMA buffer; set to the first reward)
     loss          L_r = -(R - B) · Σ_k log π(n_k | s_k),   L_total = ξ1·L_i + ξ2·L_r
-    remedies (off by default, not in the paper): entropy bonus L_r -= β · Σ_k H(π_k); advantage normalisation
-                  V <- m·V + (1 - m)·(R - B)²  (V starts at 1), then R - B is divided by √(V + 1e-12)
 
 Sampling draws from the global torch RNG (the trainer checkpoints it) and the baseline is a registered buffer, so a
 resumed run continues exactly. The baseline moves only in training mode (validation leaves it alone).
@@ -44,22 +42,18 @@ class DLAS(nn.Module):
     ``baseline_count`` (0-dim long, rewards seen).
     """
 
-    ema_copy_buffers = ("baseline", "advantage_var")  # a weight average copies these running reward statistics
+    ema_copy_buffers = ("baseline",)  # a weight average copies this running reward statistic
 
     def __init__(self, d_model: int, num_levels: int, l_max: int, hidden: int = 128, reward_delta: float = 1e-6,
-                 baseline_momentum: float = 0.9, loss_weights: tuple[float, float] = (1.0, 1.0),
-                 entropy_weight: float = 0.0, advantage_norm: bool = False):
+                 baseline_momentum: float = 0.9, loss_weights: tuple[float, float] = (1.0, 1.0)):
         super().__init__()
         self.l_max = l_max
         self.reward_delta = reward_delta
         self.momentum = baseline_momentum
         self.loss_weights = tuple(loss_weights)
-        self.entropy_weight = entropy_weight
         self.heads = nn.ModuleList(self._head(4 * d_model, hidden, l_max + 1) for _ in range(num_levels))
         self.register_buffer("baseline", torch.zeros(()))
         self.register_buffer("baseline_count", torch.zeros((), dtype=torch.long))
-        # V only with the remedy on, so checkpoints of the paper's loss keep their keys
-        self.register_buffer("advantage_var", torch.ones(()) if advantage_norm else None)
 
     @staticmethod
     def _head(d_in: int, hidden: int, actions: int) -> nn.Sequential:
@@ -98,23 +92,13 @@ class DLAS(nn.Module):
             self.baseline.mul_(self.momentum).add_((1.0 - self.momentum) * reward)
         self.baseline_count += 1
 
-    def loss(self, matching_loss: Tensor, log_prob: Tensor, entropy: Tensor | None = None) -> dict[str, Tensor]:
+    def loss(self, matching_loss: Tensor, log_prob: Tensor) -> dict[str, Tensor]:
         """``loss_total`` = ξ1·L_i + ξ2·L_r and the logged 0-dim terms ``matching_loss`` (L_i, comparable with the
-        baseline's ``loss``), ``policy_loss`` (L_r), ``reward``, ``baseline`` (the B the advantage used).
-        ``entropy`` (Σ_k H(π_k), with grad) is needed when entropy_weight > 0. Updates the baseline (and V) after
-        use, in training mode only."""
+        baseline's ``loss``), ``policy_loss`` (L_r), ``reward``, ``baseline`` (the B the advantage used). Updates
+        the baseline after use, in training mode only."""
         reward = self.reward(matching_loss)
         baseline = self.baseline.clone() if int(self.baseline_count) > 0 else reward.clone()
-        advantage = reward - baseline
-        if self.advantage_var is not None:
-            if self.training:  # V takes this step's advantage first, so the first scaled step is bounded
-                self.advantage_var.mul_(self.momentum).add_((1.0 - self.momentum) * advantage.detach() ** 2)
-            advantage = advantage / torch.sqrt(self.advantage_var + 1e-12)
-        policy_loss = -advantage * log_prob
-        if self.entropy_weight > 0:
-            if entropy is None:
-                raise ValueError("DLAS.loss: entropy_weight > 0 needs the policy entropy")
-            policy_loss = policy_loss - self.entropy_weight * entropy
+        policy_loss = -(reward - baseline) * log_prob
         xi1, xi2 = self.loss_weights
         total = xi1 * matching_loss + xi2 * policy_loss
         if self.training:

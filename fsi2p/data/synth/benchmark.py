@@ -334,44 +334,20 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
     try:
         writer = (_SevenScenesWriter if fmt == "7scenes" else _RgbdV2Writer)(tmp, K)
         for si in range(scenes):
-            name = writer.scene_name(si)
-            scene = room_scene(seed, si, name)
+            scene, scene_jobs, scene_desc = _plan_scene(writer, seed, si, seq_frames, first_sequence, trajectories,
+                                                        split_of, sequence_splits)
             scene_objs.append(scene)
-            focus = make_focus(scene, [seed, 4, si]) if trajectories == "focus" else None
-            seq_desc = []
-            for qi, nf in enumerate(seq_frames, start=first_sequence - 1):
-                poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi], focus=focus)
-                label, seq_jobs = writer.sequence(name, si, qi, poses, exposure)
-                jobs.extend(seq_jobs)
-                seq_desc.append({"sequence": label, "frames": nf})
-            if isinstance(writer, _SevenScenesWriter):
-                names = [f"sequence{qi + first_sequence}" for qi in range(len(seq_frames))]
-                which, lists = _sequence_lists(names, None if split_of is None else split_of.get(si, "train"),
-                                               sequence_splits)
-                writer.scene_splits(name, lists)
-                for k, v in lists.items():
-                    for qi, sd in enumerate(seq_desc):
-                        if names[qi] in v:
-                            sd["split"] = k
-            else:
-                which = "all" if split_of is None else split_of.get(si, "all")
-            desc_scenes.append({"name": name, "room_size_m": [round(float(x), 4) for x in scene.size],
-                                "boxes": len(scene.boxes), "split": which, "sequences": seq_desc})
-            if focus is not None:
-                desc_scenes[-1]["focus"] = {"station": [round(float(x), 4) for x in focus.station],
-                                            "target": [round(float(x), 4) for x in focus.target],
-                                            "radius_m": focus.radius, "spread_m": focus.spread}
+            jobs.extend(scene_jobs)
+            desc_scenes.append(scene_desc)
         writer.finish()
         desc = _description(fmt, seed, scenes, frames, len(seq_frames), height, width, noise, K, preset, desc_scenes,
                             split_of)
-        if trajectories != "walk":  # the walk benchmark's synth.json stays byte-identical to version 3's
-            desc["trajectories"] = trajectories
-        if preset is not None and "preset_version" in preset_spec(preset):
-            desc["preset_version"] = preset_spec(preset)["preset_version"]
-        if extra_train_sequences:  # the plain preset's synth.json stays byte-identical
-            desc["extra_train_sequences"] = int(extra_train_sequences)
-        if extra_train_rooms:
-            desc["extra_train_rooms"] = int(extra_train_rooms)
+        # only what differs from the plain presets: their synth.json stays byte-identical to version 3's
+        extras = {"trajectories": trajectories if trajectories != "walk" else None,
+                  "preset_version": preset_spec(preset).get("preset_version") if preset is not None else None,
+                  "extra_train_sequences": int(extra_train_sequences) or None,
+                  "extra_train_rooms": int(extra_train_rooms) or None}
+        desc.update({k: v for k, v in extras.items() if v is not None})
 
         state = {"scenes": scene_objs, "K": K, "height": height, "width": width, "noise": noise, "seed": int(seed)}
         _render_all(jobs, state, workers, progress)
@@ -388,6 +364,40 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
         raise
     desc["seconds"] = time.perf_counter() - t0
     return desc
+
+
+def _plan_scene(writer: Any, seed: int, si: int, seq_frames: list[int], first_sequence: int, trajectories: str,
+                split_of: dict[int, str] | None, sequence_splits: dict[str, list[int]] | None
+                ) -> tuple[Scene, list[_Job], dict[str, Any]]:
+    """Room ``si``: its scene, the render jobs of its sequences (camera paths drawn here) and its synth.json entry;
+    its split files are written through ``writer``."""
+    name = writer.scene_name(si)
+    scene = room_scene(seed, si, name)
+    focus = make_focus(scene, [seed, 4, si]) if trajectories == "focus" else None
+    jobs, seq_desc = [], []
+    for qi, nf in enumerate(seq_frames, start=first_sequence - 1):
+        poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi], focus=focus)
+        label, seq_jobs = writer.sequence(name, si, qi, poses, exposure)
+        jobs.extend(seq_jobs)
+        seq_desc.append({"sequence": label, "frames": nf})
+    if isinstance(writer, _SevenScenesWriter):
+        names = [f"sequence{qi + first_sequence}" for qi in range(len(seq_frames))]
+        which, lists = _sequence_lists(names, None if split_of is None else split_of.get(si, "train"),
+                                       sequence_splits)
+        writer.scene_splits(name, lists)
+        for k, v in lists.items():
+            for qi, sd in enumerate(seq_desc):
+                if names[qi] in v:
+                    sd["split"] = k
+    else:
+        which = "all" if split_of is None else split_of.get(si, "all")
+    desc = {"name": name, "room_size_m": [round(float(x), 4) for x in scene.size], "boxes": len(scene.boxes),
+            "split": which, "sequences": seq_desc}
+    if focus is not None:
+        desc["focus"] = {"station": [round(float(x), 4) for x in focus.station],
+                         "target": [round(float(x), 4) for x in focus.target],
+                         "radius_m": focus.radius, "spread_m": focus.spread}
+    return scene, jobs, desc
 
 
 def _render_all(jobs: list[_Job], state: dict[str, Any], workers: int, progress: bool) -> None:

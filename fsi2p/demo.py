@@ -56,6 +56,14 @@ def card_demo(checkpoint: str | None) -> tuple[str, int]:
     return str(data.get("protocol", "unseen-rooms")), int(data.get("demo_rooms", DEMO_ROOMS))
 
 
+def demo_checkpoint(checkpoint: str | None) -> Path:
+    """The model the demo registers with: ``checkpoint``, else the shipped seen-rooms model (whose card picks the
+    frames; ``fsi2p register``'s own default is the real-desk model)."""
+    from fsi2p.api import default_checkpoint
+
+    return Path(checkpoint) if checkpoint is not None else default_checkpoint("demo")
+
+
 def render_seen_rooms_test(raw: Path, rooms: int = DEMO_ROOMS) -> None:
     """Test sequence of the first ``rooms`` rooms of the seen-rooms preset, byte-identical to the preset's."""
     from fsi2p.data.synth import SEEN_ROOMS as P
@@ -89,7 +97,7 @@ def register_pairs(prepared: Path, checkpoint: str | None, n_pairs: int, pnp: st
     from fsi2p.data.dataset import PairDataset
     from fsi2p.geometry import metrics as M
 
-    reg = Registrator.from_checkpoint(checkpoint, device=device, warn=False)
+    reg = Registrator.from_checkpoint(demo_checkpoint(checkpoint), device=device, warn=False)
     datasets = [PairDataset(prepared, s) for s in splits_with_pairs(prepared, split)]
     items = [(ds, i) for ds in datasets for i in range(len(ds))]
     if not items:

@@ -226,3 +226,13 @@ def test_demo_split_registers_that_split_only(raw, toy_ckpt, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "no image/cloud pairs to register in split 'test'" in err and err.count("\n") == 1
     assert not (tmp_path / "test" / "demo.json").exists()
+
+
+def test_the_demo_registers_with_the_seen_rooms_model_unless_told_otherwise(tmp_path):
+    """`fsi2p register` defaults to the real-desk model; the demo's frames are the seen rooms, so its default is the
+    seen-rooms model (a demo run with the desk model registers none of them)."""
+    from fsi2p import demo
+
+    assert demo.demo_checkpoint(None) == api.DEMO_CHECKPOINT
+    assert demo.demo_checkpoint(str(tmp_path / "m.safetensors")) == tmp_path / "m.safetensors"
+    assert api.default_checkpoint("register") == api.REGISTER_CHECKPOINT != api.DEMO_CHECKPOINT

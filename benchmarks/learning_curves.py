@@ -1,7 +1,7 @@
 """Learning curves of training runs: test RR / IR / FMR / coarse PIR of evaluated checkpoints against optimizer steps
 and CPU hours. Writes JSON + Markdown + PNG. RR is the mean over the evaluation's RANSAC seeds (``--repeats``).
 
-    python benchmarks/learning_curves.py --runs runs/seen-a runs/tum-scratch --evals 'eval-[0-9]*' \
+    python benchmarks/learning_curves.py --runs runs/a runs/b --evals 'eval-[0-9]*' \
         --out benchmarks/results/learning-curves
 
 A run may be given as ``LABEL=RUN:GLOB`` to plot one run's evaluations twice under two labels, e.g. its live and its

@@ -6,7 +6,7 @@ given, using the evaluation's own iteration cap, confidence and seeds, scoring e
 ``fsi2p eval`` keeps per pair. RR is scene-balanced as in the evaluation report (a scene's mean over its pairs, then
 the mean over scenes), per seed, then mean ± population std over seeds:
 
-    python benchmarks/pnp_rescore.py --evals runs/cj-u/eval-15750-ema-val runs/demo-eval-val \
+    python benchmarks/pnp_rescore.py --evals runs/a/eval-val runs/b/eval-val \
         --estimators opencv@8 poselib@8 usac@8 --out benchmarks/results/pnp-rescore-val
 
 An estimator is ``BACKEND@PX``: a backend of ``fsi2p.geometry.pnp.PNP_BACKENDS`` and its inlier threshold in pixels

@@ -1,7 +1,7 @@
 """Side-by-side table of finished training runs (Table 2 style): validation losses from ``metrics.csv`` and test
 metrics from each run's ``fsi2p eval`` output, plus seconds per iteration. Writes JSON + Markdown.
 
-    python benchmarks/runs_table.py --runs runs/v2/m1-s0 runs/v2/m7-s0 ... --eval eval-800 \
+    python benchmarks/runs_table.py --runs runs/m1-s0 runs/m7-s0 ... --eval eval-test \
         --out benchmarks/results/table2
 
 Each run folder must hold ``metrics.csv`` (the trainer's) and ``EVAL/metrics.json`` (``fsi2p eval --out RUN/EVAL``).

@@ -39,7 +39,7 @@ PROTOCOLS = {
                   "room(s) {rooms}, views the model never saw of rooms it was trained in",
     "unseen-rooms": "unseen rooms (RGB-D V2-like): two rooms no model was trained in",
 }
-SEEN_ROOMS_PREPARE = {"frames_per_fragment": 25, "min_overlap": 0.3}  # as docs/results.md prepares the benchmark
+SEEN_ROOMS_PREPARE = {"frames_per_fragment": 25, "min_overlap": 0.3}  # as docs/data.md prepares the benchmark
 
 
 def card_demo(checkpoint: str | None) -> tuple[str, int]:

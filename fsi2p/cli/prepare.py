@@ -12,13 +12,15 @@ from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_3D
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", required=True, choices=FORMATS, help="raw dataset layout")
     parser.add_argument("--raw", required=True, help="raw download (7-Scenes: a scene folder or a folder of scenes; "
-                                                     "RGB-D V2: the folder holding imgs/ and pc/)")
+                                                     "RGB-D V2: the folder holding imgs/ and pc/; TUM: a recording "
+                                                     "folder or a folder of recordings)")
     parser.add_argument("--out", required=True, help="output folder (gets data/, metadata/, prepare.json)")
     parser.add_argument("--frames-per-fragment", type=int, default=25, help="depth frames fused per fragment")
     parser.add_argument("--min-overlap", type=float, default=None,
                         help="keep pairs with at least this overlap (default 0.5 for 7scenes, 0.3 for rgbdv2)")
     parser.add_argument("--voxel-size", type=float, default=0.025, help="fragment voxel size in metres")
-    parser.add_argument("--depth-scale", type=float, default=1000.0, help="raw depth units per metre")
+    parser.add_argument("--depth-scale", type=float, default=None,
+                        help="raw depth units per metre (default 1000, TUM 5000)")
     parser.add_argument("--max-depth", type=float, default=DEPTH_LIMIT, help="ignore depth beyond this (metres)")
     parser.add_argument("--reference", choices=("middle", "first"), default="middle",
                         help="which frame of a fragment gives its coordinate frame and its image")
@@ -26,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlap-stride", type=int, default=4, help="pixel grid step for the overlap")
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     parser.add_argument("--splits", default=None,
-                        help="rgbdv2 only: scene numbers per split, e.g. 'train=1-8;val=9,10;test=11-14'")
+                        help="rgbdv2: scene numbers per split, e.g. 'train=1-8;val=9,10;test=11-14'; tum: the held-out "
+                             "fractions of each recording, contiguous at its end (default 'val=0.15;test=0.15')")
     parser.add_argument("--workers", type=int, default=1, help="processes for fusion and overlaps")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace what --out holds when it is not an earlier preparation of this --raw")

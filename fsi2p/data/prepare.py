@@ -35,8 +35,9 @@ from fsi2p.data.raw import SPLITS, RawFrame, RawSequence, note, scan_7scenes, sc
 from fsi2p.geometry.camera import validate_intrinsics
 from fsi2p.reference import DEPTH_LIMIT, MATCH_RADIUS_3D
 
-FORMATS = ("7scenes", "rgbdv2")
-DEFAULT_MIN_OVERLAP = {"7scenes": 0.5, "rgbdv2": 0.3}  # the paper's thresholds
+FORMATS = ("7scenes", "rgbdv2", "tum")
+DEFAULT_MIN_OVERLAP = {"7scenes": 0.5, "rgbdv2": 0.3, "tum": 0.5}  # the paper's thresholds (TUM: as 7-Scenes)
+DEFAULT_DEPTH_SCALE = {"7scenes": 1000.0, "rgbdv2": 1000.0, "tum": 5000.0}  # raw depth units per metre
 FUSION_VERSION = 1  # bump when the fused clouds would change, so resumed runs rebuild them
 STATE_DIR = ".fragments"
 METADATA_KEYS = ("scene_name", "image_file", "depth_file", "cloud_file", "overlap", "cloud_to_image")
@@ -307,8 +308,8 @@ def check_prepare_arguments(fmt: str, raw_p: Path, out_p: Path, frames_per_fragm
         raise FsI2PError(f"--overlap-stride must be >= 1, got {overlap_stride}")
     if reference not in ("middle", "first"):
         raise FsI2PError(f"--reference {reference!r}: choose middle or first")
-    if splits is not None and fmt != "rgbdv2":
-        raise FsI2PError("--splits applies to --format rgbdv2 only (7-Scenes uses TrainSplit.txt/TestSplit.txt)")
+    if splits is not None and fmt == "7scenes":
+        raise FsI2PError("--splits applies to --format rgbdv2 and tum only (7-Scenes uses TrainSplit.txt/TestSplit.txt)")
     thr = DEFAULT_MIN_OVERLAP[fmt] if min_overlap is None else float(min_overlap)
     if not 0.0 <= thr <= 1.0:
         raise FsI2PError(f"--min-overlap must be in [0, 1], got {thr}")
@@ -334,8 +335,36 @@ def _group_pairs(seqs: list[RawSequence], jobs_by_seq: list[list[FragmentJob]], 
     return metadata, per_scene, split_of_seq
 
 
+def scan(fmt: str, raw: Path, scenes: list[str] | None, splits: str | None) -> list[RawSequence]:
+    """The raw layout's sequences with their splits: ``splits`` is RGB-D V2's scene numbers per split, or a TUM
+    recording's held-out fractions ``"val=0.15;test=0.15"`` (contiguous blocks at its end)."""
+    if fmt == "7scenes":
+        return scan_7scenes(raw, scenes)
+    if fmt == "rgbdv2":
+        return scan_rgbdv2(raw, scenes, splits)
+    from fsi2p.data.tum import scan_tum
+
+    return scan_tum(raw, parse_holdout(splits))
+
+
+def parse_holdout(spec: str | None) -> tuple[float, float]:
+    """``"val=0.15;test=0.15"`` (either may be left out: 0) -> (val, test); None -> (0.15, 0.15)."""
+    if spec is None:
+        return 0.15, 0.15
+    parts = {}
+    for item in spec.replace(",", ";").split(";"):
+        key, _, value = item.partition("=")
+        try:
+            parts[key.strip()] = float(value)
+        except ValueError:
+            raise FsI2PError(f"--splits {spec!r}: give the held-out fractions as val=F;test=F") from None
+    if set(parts) - {"val", "test"}:
+        raise FsI2PError(f"--splits {spec!r}: a TUM recording takes only val= and test= fractions")
+    return parts.get("val", 0.0), parts.get("test", 0.0)
+
+
 def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per_fragment: int = 25,
-            min_overlap: float | None = None, voxel_size: float = 0.025, depth_scale: float = 1000.0,
+            min_overlap: float | None = None, voxel_size: float = 0.025, depth_scale: float | None = None,
             max_depth: float = DEPTH_LIMIT, reference: str = "middle", overlap_radius: float = MATCH_RADIUS_3D,
             overlap_stride: int = 4, scenes: Iterable[str] | None = None, splits: str | None = None,
             workers: int = 1, verbose: bool = True, overwrite: bool = False) -> dict[str, Any]:
@@ -344,6 +373,8 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
     input before writing any metadata; ``out`` is claimed by :func:`claim_output` (``overwrite``), and a run that
     started on an empty ``out`` and fails leaves nothing behind."""
     raw_p, out_p = Path(raw), Path(out)
+    if depth_scale is None:
+        depth_scale = DEFAULT_DEPTH_SCALE.get(fmt, 1000.0)
     thr = check_prepare_arguments(fmt, raw_p, out_p, frames_per_fragment, min_overlap, voxel_size, depth_scale,
                                   max_depth, reference, overlap_radius, overlap_stride, splits)
     fresh = claim_output(out_p, raw_p, fmt, overwrite)
@@ -367,7 +398,7 @@ def _prepare(fmt: str, raw_p: Path, out_p: Path, thr: float, *, frames_per_fragm
 
     t0 = time.perf_counter()
     scene_list = list(scenes) if scenes is not None else None
-    seqs = scan_7scenes(raw_p, scene_list) if fmt == "7scenes" else scan_rgbdv2(raw_p, scene_list, splits)
+    seqs = scan(fmt, raw_p, scene_list, splits)
     jobs_by_seq = [make_fragment_jobs(s, out_p, frames_per_fragment, reference, voxel_size, max_depth, depth_scale,
                                       raw_p) for s in seqs]
     for s, jobs in zip(seqs, jobs_by_seq):

@@ -93,7 +93,7 @@ def _raw_intrinsics(path: Path, fmt: str, image_size: tuple[int, int] | None) ->
     return intrinsics(*DEFAULT_K[fmt])
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
+def png_size(path: Path) -> tuple[int, int] | None:
     """(W, H) from a PNG header without decoding it (None if not a PNG)."""
     try:
         with open(path, "rb") as f:
@@ -211,7 +211,7 @@ def scan_7scenes(raw: Path, scenes: list[str] | None = None) -> list[RawSequence
                 note(f"{seq_dir}: no frame-XXXXXX.depth.png files; skipped")
                 continue
             if K is None:
-                K = _raw_intrinsics(scene_dir / "camera-intrinsics.txt", "7scenes", _png_size(frames[0].depth))
+                K = _raw_intrinsics(scene_dir / "camera-intrinsics.txt", "7scenes", png_size(frames[0].depth))
             out.append(RawSequence(scene_dir.name, f"{scene_dir.name}/{seq_dir.name}", splits[n], K, frames))
     if not out:
         raise FsI2PError(f"{raw}: no frames found in any seq-XX/ folder")
@@ -367,7 +367,7 @@ def scan_rgbdv2(raw: Path, scenes: list[str] | None = None, splits: str | None =
             note(f"{scene_dir}: no NNNNN-depth.png files; skipped")
             continue
         if K is None:
-            K = _raw_intrinsics(K_path, "rgbdv2", _png_size(frames[0].depth))
+            K = _raw_intrinsics(K_path, "rgbdv2", png_size(frames[0].depth))
         name = f"{RGBD_SCENE_PREFIX}{scene_dir.name}"
         out.append(RawSequence(name, name, split_of[n], K, sorted(frames, key=lambda f: f.number)))
     if not out:

@@ -309,7 +309,8 @@ def check_prepare_arguments(fmt: str, raw_p: Path, out_p: Path, frames_per_fragm
     if reference not in ("middle", "first"):
         raise FsI2PError(f"--reference {reference!r}: choose middle or first")
     if splits is not None and fmt == "7scenes":
-        raise FsI2PError("--splits applies to --format rgbdv2 and tum only (7-Scenes uses TrainSplit.txt/TestSplit.txt)")
+        raise FsI2PError("--splits applies to --format rgbdv2 and tum only (7-Scenes uses TrainSplit.txt / "
+                         "TestSplit.txt)")
     thr = DEFAULT_MIN_OVERLAP[fmt] if min_overlap is None else float(min_overlap)
     if not 0.0 <= thr <= 1.0:
         raise FsI2PError(f"--min-overlap must be in [0, 1], got {thr}")

@@ -3,7 +3,7 @@
     from fsi2p.api import Registrator
     reg = Registrator.from_checkpoint("model.safetensors", device="auto")   # weights + config, never pickle
     out = reg(image, cloud, K)                  # image (H, W, 3) uint8 RGB, cloud (N, 3) metres, K (3, 3) of image
-    out.registered, out.reason                  # whether the pose can be trusted, and why (inliers, ratio, score)
+    out.registered, out.reason                  # whether the pose can be trusted, and why (give depth: it checks it)
     out.transform                               # (4, 4) cloud -> camera (p_cam = R p + t), docs/conventions.md
     out.pixels, out.points, out.inliers         # (M, 2) (u, v) in YOUR image's resolution, (M, 3), (M,) bool
     out.score, out.num_inliers, out.timings     # inlier ratio, count, {"preprocess", "model", "pnp", "total"} s
@@ -84,9 +84,9 @@ class RegistrationResult:
     correspondences: pixels (M, 2) float64 (u, v) in the INPUT image's resolution, points (M, 3) float64 in the
     cloud frame, scores (M,) the model's match scores. inliers: (M,) bool PnP inliers. point_indices: (M,) int64
     rows of the input cloud (-1 when the model does not say). score: inlier ratio num_inliers / M (0 when M = 0).
-    success: PnP found a pose. registered: the pose can be trusted (:func:`fsi2p.engine.inference.decide`: PnP found
-    it with enough inliers, inlier ratio and match score); reason: why or why not, in words. match_score: the mean
-    model score of the inlier matches. timings: seconds of "preprocess", "model", "pnp", "total".
+    success: PnP found a pose. registered: the pose can be trusted (:func:`fsi2p.engine.inference.decide`: enough
+    inliers, inlier ratio and match score, and with depth enough of the cloud on the measured depth); reason: why or
+    why not, in words. match_score: the mean model score of the inlier matches. timings: seconds of "preprocess", "model", "pnp", "total".
     image_size / model_image_size: (H, W) of the input image and of what the model saw. num_points: cloud points
     the model saw (after subsampling). warnings: the scale warnings raised for this input.
     """
@@ -133,7 +133,8 @@ class RegistrationResult:
             "registered": bool(self.registered), "reason": self.reason,
             "transform": np.asarray(self.transform, dtype=float).tolist(), "success": bool(self.success),
             "num_correspondences": int(len(self.inliers)), "num_inliers": int(self.num_inliers),
-            "score": float(self.score), "match_score": float(self.match_score), "timings": {k: float(v) for k, v in self.timings.items()},
+            "score": float(self.score), "match_score": float(self.match_score),
+            "timings": {k: float(v) for k, v in self.timings.items()},
             "image_size": list(self.image_size), "model_image_size": list(self.model_image_size),
             "num_points": int(self.num_points), "warnings": list(self.warnings),
         }

@@ -35,7 +35,6 @@ from tqdm import tqdm
 from fsi2p.models.ssm import fused
 from fsi2p.models.ssm.blocks import inverse_softplus_dt
 from fsi2p.models.ssm.ops import available_backends, selective_scan
-from fsi2p.models.ssm.ref import selective_scan_ref
 
 RESULTS = Path(__file__).resolve().parent / "results"
 E, N = 512, 16

@@ -86,7 +86,8 @@ class RegistrationResult:
     rows of the input cloud (-1 when the model does not say). score: inlier ratio num_inliers / M (0 when M = 0).
     success: PnP found a pose. registered: the pose can be trusted (:func:`fsi2p.engine.inference.decide`: enough
     inliers, inlier ratio and match score, and with depth enough of the cloud on the measured depth); reason: why or
-    why not, in words. match_score: the mean model score of the inlier matches. timings: seconds of "preprocess", "model", "pnp", "total".
+    why not, in words. match_score: the mean model score of the inlier matches. timings: seconds of
+    "preprocess", "model", "pnp", "total".
     image_size / model_image_size: (H, W) of the input image and of what the model saw. num_points: cloud points
     the model saw (after subsampling). warnings: the scale warnings raised for this input.
     """

@@ -157,7 +157,6 @@ def _fine_scene(seed, h=8, w=12, n=40):
     Neighbouring pixels are 0.05 m apart: neither positive (< 0.0375) nor negative (> 0.1), so all three cases occur.
     """
     g = torch.Generator().manual_seed(seed)
-    K = torch.tensor([[40.0, 0, 5.5], [0, 40.0, 3.5], [0, 0, 1]], dtype=torch.float64)
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
     z = torch.full_like(u, 2.0)
     img_points = torch.stack([(u - 5.5) * z / 40, (v - 3.5) * z / 40, z], -1)  # (H, W, 3)

@@ -23,7 +23,6 @@ from fsi2p.models.ssm import (
 )
 from fsi2p.models.ssm import fused, ops
 from fsi2p.models.ssm.chunked import selective_scan_chunked
-from fsi2p.models.ssm.torch_scan import selective_scan_torch
 
 HAVE_NUMBA = fused.AVAILABLE
 CPU_BACKENDS = ["torch", "chunked"] + (["fused"] if HAVE_NUMBA else [])

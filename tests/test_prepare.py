@@ -215,7 +215,8 @@ def test_projection_depth_error_flags_wrong_conventions():
 def test_prepare_7scenes_layout_keys_and_pairs(prepared7, raw7):
     out = prepared7
     data = out / "data"
-    assert sorted(p.name for p in (out / "metadata").iterdir()) == ["test.pkl", "train.pkl", "val.pkl"]
+    assert sorted(p.name for p in (out / "metadata").iterdir()) == ["fragments.json", "test.pkl", "train.pkl",
+                                                                         "val.pkl"]
     np.testing.assert_allclose(np.loadtxt(data / "toyroom" / "camera-intrinsics.txt"), K_TOY)
     summary = json.loads((out / "prepare.json").read_text())
     assert summary["sequence_splits"] == {"toyroom/seq-01": "train", "toyroom/seq-02": "val", "toyroom/seq-03": "test"}

@@ -20,8 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "prepare": ("fsi2p.cli.prepare", "build 2D3D-MATR-style pairs from raw 7-Scenes / RGB-D V2 / synth frames"),
     "check": ("fsi2p.cli.check", "verify prepared pairs: cloud projected with the GT pose vs depth, GT-PnP"),
     "train": ("fsi2p.cli.train", "train a model (single process, or under torchrun for DDP)"),
+    "adapt": ("fsi2p.cli.adapt", "fine-tune a model on your own RGB-D recording within a time budget"),
     "eval": ("fsi2p.cli.eval", "evaluate a checkpoint with the 2D3D-MATR protocol"),
     "register": ("fsi2p.cli.register", "register your own image + intrinsics + point cloud"),
+    "localize": ("fsi2p.cli.localize", "camera poses of new images in a scene adapted with fsi2p adapt"),
     "demo": ("fsi2p.cli.demo", "register synthetic (or your raw) pairs with the shipped model, no download needed"),
     "export": ("fsi2p.cli.export", "slim a checkpoint to one weights file (optionally fp16) for sharing"),
 }

@@ -128,6 +128,7 @@ def file_stamp(path: Path) -> list[int]:
     return [int(st.st_size), int(st.st_mtime_ns)]
 
 
+FRAGMENTS_FILE = "fragments.json"  # in metadata/: every fragment with its pose in the recording's frame
 SOURCE_FILE = "source.json"  # in STATE_DIR, written first: the raw folder and format the output belongs to
 LAYOUT = ("data", "metadata", STATE_DIR, "prepare.json")  # what prepare writes into --out
 
@@ -319,6 +320,22 @@ def check_prepare_arguments(fmt: str, raw_p: Path, out_p: Path, frames_per_fragm
     return thr
 
 
+def fragment_records(seqs: list[RawSequence], jobs_by_seq: list[list[FragmentJob]], states: list[dict[str, Any]]
+                     ) -> list[dict[str, Any]]:
+    """One record per fragment (``metadata/fragments.json``): its files, split and ``cloud_to_world``, the (4, 4)
+    pose of its reference camera in the recording's frame (the cloud is in that camera's coordinates), so a pose
+    found against a fragment can be given in the scene's frame."""
+    records, states_iter = [], iter(states)
+    for s, jobs in zip(seqs, jobs_by_seq):
+        for job in jobs:
+            state = next(states_iter)
+            records.append({"scene_name": s.scene, "sequence": job.folder, "split": s.split,
+                            "cloud_file": job.rel("cloud"), "image_file": job.rel("color"),
+                            "depth_file": job.rel("depth"), "frames": state["frames"],
+                            "cloud_to_world": np.asarray(job.ref_frame.pose, dtype=np.float64).tolist()})
+    return records
+
+
 def _group_pairs(seqs: list[RawSequence], jobs_by_seq: list[list[FragmentJob]], pair_lists: list[list[dict]]
                  ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, dict[str, int]], dict[str, str]]:
     """Pairs per split, fragment and pair counts per scene, and each sequence's split."""
@@ -421,6 +438,7 @@ def _prepare(fmt: str, raw_p: Path, out_p: Path, thr: float, *, frames_per_fragm
 
     for split in SPLITS:
         save_pickle(out_p / "metadata" / f"{split}.pkl", metadata[split])
+    write_text(out_p / "metadata" / FRAGMENTS_FILE, json.dumps(fragment_records(seqs, jobs_by_seq, states)) + "\n")
     npts = np.array([st["num_points"] for st in states])
     summary = {
         "version": __version__,

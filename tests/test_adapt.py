@@ -184,3 +184,17 @@ def test_localize_command_writes_one_row_per_image_and_no_pose_when_not_localize
     assert len(lines) == 1 + len(images) and lines[0].endswith("T23")
     assert main(["localize", "--scene", str(out), "--image", str(images[0]), "--out", str(tmp_path / "loc")]) == 2
     assert "not empty" in capsys.readouterr().err
+
+
+def test_a_7scenes_scene_without_validation_holds_out_its_last_training_sequence(scene, tmp_path):
+    from fsi2p.data import synth
+
+    raw = tmp_path / "raw"  # TrainSplit 1, 2; TestSplit 3; an empty ValSplit.txt
+    synth.generate(raw, fmt="7scenes", scenes=1, frames=30, seed=5, height=96, width=128, sequences=3,
+                   progress=False)
+    out = tmp_path / "run"
+    A.adapt(options(scene, out, raw=str(raw / "synth_00"), minutes=1e-4))
+    meta = json.loads((out / "data" / "prepare.json").read_text())
+    assert meta["sequence_splits"] == {"synth_00/seq-01": "train", "synth_00/seq-02": "val",
+                                       "synth_00/seq-03": "test"}
+    assert A.adapt_config(options(scene, out), out).data.train_split == "train"

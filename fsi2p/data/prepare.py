@@ -353,11 +353,12 @@ def _group_pairs(seqs: list[RawSequence], jobs_by_seq: list[list[FragmentJob]], 
     return metadata, per_scene, split_of_seq
 
 
-def scan(fmt: str, raw: Path, scenes: list[str] | None, splits: str | None) -> list[RawSequence]:
+def scan(fmt: str, raw: Path, scenes: list[str] | None, splits: str | None, hold_out_val: bool = False
+         ) -> list[RawSequence]:
     """The raw layout's sequences with their splits: ``splits`` is RGB-D V2's scene numbers per split, or a TUM
     recording's held-out fractions ``"val=0.15;test=0.15"`` (contiguous blocks at its end)."""
     if fmt == "7scenes":
-        return scan_7scenes(raw, scenes)
+        return scan_7scenes(raw, scenes, hold_out_val)
     if fmt == "rgbdv2":
         return scan_rgbdv2(raw, scenes, splits)
     from fsi2p.data.tum import scan_tum
@@ -385,11 +386,13 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
             min_overlap: float | None = None, voxel_size: float = 0.025, depth_scale: float | None = None,
             max_depth: float = DEPTH_LIMIT, reference: str = "middle", overlap_radius: float = MATCH_RADIUS_3D,
             overlap_stride: int = 4, scenes: Iterable[str] | None = None, splits: str | None = None,
-            workers: int = 1, verbose: bool = True, overwrite: bool = False) -> dict[str, Any]:
+            workers: int = 1, verbose: bool = True, overwrite: bool = False, hold_out_val: bool = False
+            ) -> dict[str, Any]:
     """Build the 2D3D-MATR layout under ``out`` from a raw dataset (see module docstring): check -> scan -> fuse
     fragments -> overlaps and pairs -> metadata + ``prepare.json``. Returns that summary. Raises FsI2PError on bad
     input before writing any metadata; ``out`` is claimed by :func:`claim_output` (``overwrite``), and a run that
-    started on an empty ``out`` and fails leaves nothing behind."""
+    started on an empty ``out`` and fails leaves nothing behind. ``hold_out_val``: a 7-Scenes-layout scene without
+    a validation sequence gives its last training sequence to validation (``fsi2p adapt``)."""
     raw_p, out_p = Path(raw), Path(out)
     if depth_scale is None:
         depth_scale = DEFAULT_DEPTH_SCALE.get(fmt, 1000.0)
@@ -400,7 +403,7 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
         return _prepare(fmt, raw_p, out_p, thr, frames_per_fragment=frames_per_fragment, voxel_size=voxel_size,
                         depth_scale=depth_scale, max_depth=max_depth, reference=reference,
                         overlap_radius=overlap_radius, overlap_stride=overlap_stride, scenes=scenes, splits=splits,
-                        workers=workers, verbose=verbose)
+                        workers=workers, verbose=verbose, hold_out_val=hold_out_val)
     except (Exception, KeyboardInterrupt):
         if fresh:
             remove_layout(out_p)
@@ -409,14 +412,15 @@ def prepare(fmt: str, raw: str | os.PathLike, out: str | os.PathLike, frames_per
 
 def _prepare(fmt: str, raw_p: Path, out_p: Path, thr: float, *, frames_per_fragment: int, voxel_size: float,
              depth_scale: float, max_depth: float, reference: str, overlap_radius: float, overlap_stride: int,
-             scenes: Iterable[str] | None, splits: str | None, workers: int, verbose: bool) -> dict[str, Any]:
+             scenes: Iterable[str] | None, splits: str | None, workers: int, verbose: bool,
+             hold_out_val: bool = False) -> dict[str, Any]:
     from fsi2p import __version__
     from fsi2p.atomic import write_text
     from fsi2p.data.io import atomic_path, save_pickle
 
     t0 = time.perf_counter()
     scene_list = list(scenes) if scenes is not None else None
-    seqs = scan(fmt, raw_p, scene_list, splits)
+    seqs = scan(fmt, raw_p, scene_list, splits, hold_out_val)
     jobs_by_seq = [make_fragment_jobs(s, out_p, frames_per_fragment, reference, voxel_size, max_depth, depth_scale,
                                       raw_p) for s in seqs]
     for s, jobs in zip(seqs, jobs_by_seq):
@@ -446,7 +450,8 @@ def _prepare(fmt: str, raw_p: Path, out_p: Path, thr: float, *, frames_per_fragm
         "arguments": {"raw": str(raw_p), "out": str(out_p), "frames_per_fragment": frames_per_fragment,
                       "min_overlap": thr, "voxel_size": voxel_size, "depth_scale": depth_scale,
                       "max_depth": max_depth, "reference": reference, "overlap_radius": overlap_radius,
-                      "overlap_stride": overlap_stride, "scenes": scene_list, "splits": splits, "workers": workers},
+                      "overlap_stride": overlap_stride, "scenes": scene_list, "splits": splits, "workers": workers,
+                      "hold_out_val": hold_out_val},
         "counts": {k: len(v) for k, v in metadata.items()},
         "per_scene": per_scene,
         "sequence_splits": split_of_seq,

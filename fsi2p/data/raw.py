@@ -137,10 +137,11 @@ def _read_split_file(path: Path) -> set[int]:
     return out
 
 
-def _7scenes_splits(scene_dir: Path, seq_numbers: list[int]) -> dict[int, str]:
+def _7scenes_splits(scene_dir: Path, seq_numbers: list[int], hold_out_val: bool = False) -> dict[int, str]:
     """Sequence number -> split. TestSplit.txt -> test; ValSplit.txt (ours, e.g. from ``fsi2p synth``) -> val;
-    TrainSplit.txt -> train (all but test/val when it is absent). Without a ValSplit.txt, the last training
-    sequence of a scene with >= 2 of them becomes validation (7-Scenes has no official validation split)."""
+    TrainSplit.txt -> train (all but test/val when it is absent). Without a ValSplit.txt (or, with
+    ``hold_out_val``, without a validation sequence), the last training sequence of a scene with >= 2 of them
+    becomes validation (7-Scenes has no official validation split)."""
     files = {name: scene_dir / f"{name.capitalize()}Split.txt" for name in SPLITS}
     lists = {name: _read_split_file(p) if p.is_file() else None for name, p in files.items()}
     splits: dict[int, str] = {}
@@ -153,7 +154,8 @@ def _7scenes_splits(scene_dir: Path, seq_numbers: list[int]) -> dict[int, str]:
         else:
             note(f"{scene_dir.name}/seq-{n:02d} is in none of the *Split.txt files; skipped")
     trains = sorted(n for n, s in splits.items() if s == "train")
-    if lists["val"] is None and len(trains) >= 2:
+    no_val = lists["val"] is None or (hold_out_val and "val" not in splits.values())
+    if no_val and len(trains) >= 2:
         splits[trains[-1]] = "val"
     return splits
 
@@ -186,8 +188,9 @@ def _report_missing_depth(folder: Path, stems_with_depth: set[str], color_re: re
         note(f"{folder}: {len(lost)} colour frame(s) without a depth file, left out ({shown})")
 
 
-def scan_7scenes(raw: Path, scenes: list[str] | None = None) -> list[RawSequence]:
-    """Every sequence of every 7-Scenes-layout scene under ``raw`` (poses read and checked here)."""
+def scan_7scenes(raw: Path, scenes: list[str] | None = None, hold_out_val: bool = False) -> list[RawSequence]:
+    """Every sequence of every 7-Scenes-layout scene under ``raw`` (poses read and checked here; ``hold_out_val``:
+    see :func:`_7scenes_splits`)."""
     scene_dirs = find_7scenes_scenes(raw)
     if not scene_dirs:
         hint = " (unzip the seq-XX.zip archives first)" if any(raw.rglob("seq-*.zip")) else ""
@@ -201,7 +204,7 @@ def scan_7scenes(raw: Path, scenes: list[str] | None = None) -> list[RawSequence
     out = []
     for scene_dir in scene_dirs:
         seqs = {int(_SEQ_RE.match(d.name).group(1)): d for d in _seq_dirs(scene_dir)}  # type: ignore[union-attr]
-        splits = _7scenes_splits(scene_dir, sorted(seqs))
+        splits = _7scenes_splits(scene_dir, sorted(seqs), hold_out_val)
         K = None
         for n, seq_dir in sorted(seqs.items()):
             if n not in splits:

@@ -14,8 +14,8 @@ best so far. It stops at the first validation after ``minutes`` (training and va
 ``--resume``), after ``patience`` validations without improvement, or at ``max_steps``.
 
 Held-out views must be new views: validation is a contiguous block of the recording (a TUM recording's end
-block, ``holdout``; a 7-Scenes-layout scene's validation sequence), and a test block, when asked for, is prepared
-but never trained or selected on.
+block, ``holdout``; a 7-Scenes-layout scene's validation sequence, else its last training sequence), and a test
+block or sequence, when there is one, is prepared but never trained or selected on.
 """
 
 from __future__ import annotations
@@ -121,13 +121,15 @@ def prepare_recording(opts: AdaptOptions, out: Path) -> dict[str, Any]:
     fmt = detect_format(raw) if opts.fmt == "auto" else opts.fmt
     splits = opts.holdout if fmt == "tum" else None
     summary = prepare(fmt, raw, out / "data", frames_per_fragment=opts.frames_per_fragment,
-                      min_overlap=opts.min_overlap, splits=splits, workers=opts.workers, verbose=False)
+                      min_overlap=opts.min_overlap, splits=splits, workers=opts.workers, verbose=False,
+                      hold_out_val=fmt == "7scenes")
     counts = summary["counts"]
     if not counts.get("train"):
         raise FsI2PError(f"--raw {raw}: no training pairs after preparation ({counts})")
     if not counts.get("val"):
         hint = ("raise the val= fraction of --holdout" if fmt == "tum" else
-                "a 7-Scenes-layout scene needs two training sequences or a ValSplit.txt")
+                "a 7-Scenes-layout scene needs two training sequences (the last is held out) or a "
+                "ValSplit.txt")
         raise FsI2PError(f"--raw {raw}: no validation pairs to select on ({counts}); {hint}")
     return {"format": fmt, "counts": counts}
 

@@ -198,3 +198,23 @@ def test_a_7scenes_scene_without_validation_holds_out_its_last_training_sequence
     assert meta["sequence_splits"] == {"synth_00/seq-01": "train", "synth_00/seq-02": "val",
                                        "synth_00/seq-03": "test"}
     assert A.adapt_config(options(scene, out), out).data.train_split == "train"
+
+
+def test_the_localize_benchmark_scores_held_out_views_against_their_fragments_pose(scene, tmp_path):
+    import argparse
+
+    from bench_scripts import load_benchmark
+
+    bench = load_benchmark("localize")
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    assert bench.errors(np.linalg.inv(T), T) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert bench.errors(None, T) == (float("inf"), float("inf"))
+    out = tmp_path / "run"
+    A.adapt(options(scene, out, minutes=1e-4))
+    args = argparse.Namespace(scene=str(out), checkpoint=None, split="val", fragments="train")
+    payload = bench.run(args)
+    s = payload["summary"]
+    assert s["images"] == len(bench.views(out / "data", "val")) == 2 and s["fragments"] == 6
+    assert s["within_10cm_10deg_percent"] >= s["within_5cm_5deg_percent"]
+    assert "| views |" in bench.markdown(payload)

@@ -33,7 +33,7 @@ MIN_INLIERS_WITHOUT_DEPTH = (0, 30, 60, 100, 200, 300, 500, 800, 1000, 1200, 150
 TARGET_PRECISION = 0.95
 
 
-FEATURES = ("inliers", "ratio", "score", "agreement", "posed", "right")
+FEATURES = ("inliers", "ratio", "score", "agreement", "posed", "right", "right_pnp")
 
 
 def _dataset(settings: dict[str, Any]):
@@ -51,7 +51,7 @@ def _dataset(settings: dict[str, Any]):
 def pair_features(folder: Path) -> dict[str, np.ndarray]:
     """Per pair: inliers, inlier ratio, mean inlier match score, depth agreement of the pose (the decision's
     :func:`fsi2p.geometry.metrics.depth_agreement`), whether PnP found a pose, whether it is right."""
-    from fsi2p.geometry.metrics import depth_agreement
+    from fsi2p.geometry.metrics import depth_agreement, rmse_from_moments
 
     payload = json.loads((folder / "metrics.json").read_text())
     settings = payload["settings"]
@@ -63,6 +63,9 @@ def pair_features(folder: Path) -> dict[str, np.ndarray]:
             inl = np.asarray(z["inliers"], dtype=bool)
             scores = np.asarray(z["corr_scores"], dtype=np.float64)
             T_est, K = np.asarray(z["T_est"]), np.asarray(z["K"])
+            # with eval.depth_refinement the PnP pose is kept beside the refined one: without depth it is the answer
+            rmse_pnp = (rmse_from_moments(np.asarray(z["T_pnp"]), np.asarray(z["T_gt"]), np.asarray(z["cloud_mean"]),
+                                          np.asarray(z["cloud_second_moment"])) if "T_pnp" in z.files else None)
         pair = dataset[int(p["index"])]
         n, m = int(inl.sum()), len(inl)
         rmse = p.get("rmse")
@@ -73,6 +76,7 @@ def pair_features(folder: Path) -> dict[str, np.ndarray]:
                                  if rmse is not None else 0.0)
         rows["posed"].append(rmse is not None)
         rows["right"].append(rmse is not None and float(rmse) < threshold)
+        rows["right_pnp"].append(rows["right"][-1] if rmse_pnp is None else rmse_pnp < threshold)
     return {k: np.asarray(v) for k, v in rows.items()}
 
 
@@ -178,9 +182,12 @@ def main(argv: list[str] | None = None) -> int:
     choice = {name: pair_features(folder) for name, folder in _named(args.choose).items()}
     tests = {name: pair_features(folder) for name, folder in _named(args.test).items()}
     with_depth, top = choose(choice, GRIDS["with depth"])
-    without, top_without = choose(choice, without_depth_grid(with_depth)) if with_depth is not None else (None, [])
+    # without depth nothing refines the pose: its rule is chosen and scored on the PnP poses
+    choice_pnp, tests_pnp = ({n: {**f, "right": f["right_pnp"]} for n, f in sets.items()} for sets in (choice, tests))
+    without, top_without = (choose(choice_pnp, without_depth_grid(with_depth)) if with_depth is not None
+                            else (None, []))
     results = {"with depth": _result("with depth", with_depth, top, choice, tests),
-               "without depth": _result("without depth", without, top_without, choice, tests)}
+               "without depth": _result("without depth", without, top_without, choice_pnp, tests_pnp)}
     text = markdown(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     root = Path(__file__).resolve().parent.parent  # the command names folders relative to the repository

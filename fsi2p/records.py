@@ -68,6 +68,7 @@ class Registration:
     score: float = 0.0
     success: bool = True
     timings: dict[str, float] = field(default_factory=dict)
+    pnp_transform: np.ndarray | None = None  # (4, 4) the PnP pose when ``transform`` is a refinement of it
 
     @property
     def num_inliers(self) -> int:

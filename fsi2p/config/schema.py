@@ -296,6 +296,10 @@ class EvalConfig:
     min_match_score: float = 0.62
     min_depth_agreement: float = 0.4
     min_inliers_without_depth: int = 2500
+    # with the image's depth: refine the PnP pose by point-to-plane ICP of the cloud on the depth
+    # (fsi2p.geometry.refine), kept when it puts no less of the cloud on the measured depth. Not the reference
+    # protocol (which scores the PnP pose), so off by default; the shipped models turn it on for register / localize
+    depth_refinement: bool = False
 
 
 @dataclass

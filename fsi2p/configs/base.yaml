@@ -153,3 +153,5 @@ eval:                       # sec. 5
   min_match_score: 0.62
   min_depth_agreement: 0.4
   min_inliers_without_depth: 2500
+  # with the image's depth, refine the PnP pose by ICP on it (not the reference protocol; docs/results.md)
+  depth_refinement: false

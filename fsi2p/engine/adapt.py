@@ -165,6 +165,7 @@ class Adaptation:
             earlier.stopped = None
         self.state = earlier or AdaptState(options=_jsonable(asdict(opts)))
         self.clock = time.monotonic
+        self._work_start, self._validation_minutes = self.clock(), 0.0
 
     def info(self, message: str) -> None:
         sys.stderr.write(f"[fsi2p adapt] {message}\n")
@@ -194,7 +195,7 @@ class Adaptation:
         return self.state
 
     def _timed(self, work: Callable[[], None]) -> None:
-        t0 = self.clock()
+        t0 = self._work_start = self.clock()
         work()
         self.state.minutes += (self.clock() - t0) / 60.0
         self._save_state()
@@ -218,7 +219,8 @@ class Adaptation:
         target = (self.state.step // self.opts.eval_every + 1) * self.opts.eval_every
         if self.opts.max_steps is not None:
             target = min(target, self.opts.max_steps)
-        left = max(self.opts.minutes - self.state.minutes, 0.01)
+        # the round's training ends early enough for its validation (as long as the last one) to fit the budget
+        left = max(self.opts.minutes - self.state.minutes - self._validation_minutes, 0.01)
         cfg = apply_overrides(self.cfg, [f"train.max_iterations={target}", f"train.max_minutes={left}"])
         run = self.out / "train"
         result = train(cfg, run, resume=ckpt.find_last_checkpoint(run) is not None, data=self.data,
@@ -232,7 +234,9 @@ class Adaptation:
                            repeats=1, max_pairs=self.opts.val_pairs, verbose=False, data=self.data,
                            model_builder=self.model_builder)
         mean = payload["summary"]["mean"]
-        row = {"step": step, "minutes": round(self.state.minutes + (self.clock() - t0) / 60.0, 3),
+        now = self.clock()
+        self._validation_minutes = (now - t0) / 60.0
+        row = {"step": step, "minutes": round(self.state.minutes + (now - self._work_start) / 60.0, 3),
                "rr": float(mean["rr"]), "ir": float(mean["ir"]), "fmr": float(mean["fmr"]),
                "pairs": len(payload["summary"]["pairs"])}
         self.state.history.append(row)

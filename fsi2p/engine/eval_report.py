@@ -147,6 +147,8 @@ def write_pair_npz(path: Path, o: PairOutcome, record: dict[str, Any]) -> None:
         "timings": np.asarray(json.dumps({"model": o.t_model, "pnp": [r.timings.get("pnp", math.nan) for r in regs]})),
         "scene": np.asarray(o.scene), "image_id": np.asarray(o.image_id), "cloud_id": np.asarray(o.cloud_id),
     }
+    if regs[0].pnp_transform is not None:  # eval.depth_refinement changed the pose: the PnP one beside it
+        arrays["T_pnp"] = regs[0].pnp_transform
     arrays.update(o.arrays)
     with open(path, "wb") as f:
         np.savez(f, **arrays)

@@ -62,7 +62,7 @@ from fsi2p.engine.diagnostics import (GT_COARSE_OUTPUTS, MMD_OUTPUT, after_forwa
                                      mmd_statistics, pir_statistics)
 from fsi2p.engine.eval_report import (PairOutcome, commit_outputs, extra_markdown, pair_file, pair_record,
                                       write_pair_npz)
-from fsi2p.engine.inference import decide, match, solve
+from fsi2p.engine.inference import finish, match, solve
 from fsi2p.engine.seeding import derive_seed, seeded, worker_init_fn
 from fsi2p.engine.sources import DataSource, SeededDataset, default_data_source, default_model_builder
 from fsi2p.errors import FsI2PError
@@ -189,9 +189,10 @@ def evaluate_batch(model: nn.Module, batch: Any, extras: dict[str, Any], cfg: Co
     scene = str(batch.meta.get("scene", ""))
     results, regs, decisions = [], [], []
     for r in range(e.repeats):
-        reg = solve(corr, K, e, batch.pixel_scale, seed=e.seed + r)
+        reg, decision = finish(solve(corr, K, e, batch.pixel_scale, seed=e.seed + r), corr, e, cloud=eval_points,
+                               depth=depth, K=K)
         regs.append(reg)
-        decisions.append(decide(reg, corr, e, cloud=eval_points, depth=depth, K=K))
+        decisions.append(decision)
         # A failed RANSAC returns no pose (the reference would score OpenCV's zero rvec/tvec, i.e. the identity,
         # which is exactly right for a pair whose cloud is expressed in that camera's frame).
         T_est = reg.transform if reg.success else None

@@ -12,7 +12,8 @@ least ``corr_pixels`` (M, 2) (u, v) pixels of the batch image, ``corr_scores`` (
 (``coarse_img_idx``, ``coarse_pcd_idx``, ``level_depths``, ...) are passed on.
 
 The pieces are public so the evaluator can run the model once and PnP several times:
-:func:`match` (:func:`run_model` -> :func:`select_matches`) -> :func:`solve` -> :func:`decide`.
+:func:`match` (:func:`run_model` -> :func:`select_matches`) -> :func:`solve` -> :func:`finish` (:func:`refine`
+with the image's depth when ``eval.depth_refinement``, then :func:`decide`).
 
 The decision (:func:`decide`): a pose is *registered* when PnP found one with enough inliers, inlier ratio and
 inlier match score and, given the image's depth, it puts enough of the cloud on the measured surfaces; without depth
@@ -235,6 +236,34 @@ def decide(reg: Registration, corr: Correspondences, settings: Any, *, cloud: An
     return Decision(True, f"{n} inliers ({ratio:.0%} of {m}), mean inlier match score {score:.2f}{fit}", **seen)
 
 
+def refine(reg: Registration, settings: Any, *, cloud: Any = None, depth: Any = None, K: Any = None
+           ) -> Registration:
+    """With ``eval.depth_refinement`` and the image's ``depth`` (H, W) metres: ``reg`` with its pose refined by ICP
+    of ``cloud`` (N, 3) on the depth (:func:`fsi2p.geometry.refine.refine_with_depth`; the PnP pose kept in
+    ``pnp_transform``) when the refined pose puts no less of the cloud on the measured depth; else ``reg``."""
+    if not (getattr(settings, "depth_refinement", False) and reg.success and depth is not None and cloud is not None):
+        return reg
+    from fsi2p.geometry.refine import refine_with_depth
+
+    start = time.perf_counter()
+    pts, K = _as_array(cloud), _as_array(K)
+    dep = _as_array(depth).reshape(_as_array(depth).shape[-2:])
+    T, paired = refine_with_depth(reg.transform, pts, dep, K)
+    tol = settings.inlier_radius
+    if paired == 0 or depth_agreement(T, pts, dep, K, tol) < depth_agreement(reg.transform, pts, dep, K, tol):
+        return reg
+    timings = {**reg.timings, "refine": time.perf_counter() - start}
+    return Registration(transform=T, inliers=reg.inliers, score=reg.score, success=True, timings=timings,
+                        pnp_transform=np.asarray(reg.transform))
+
+
+def finish(reg: Registration, corr: Correspondences, settings: Any, *, cloud: Any = None, depth: Any = None,
+           K: Any = None) -> tuple[Registration, Decision]:
+    """After PnP: the depth refinement (:func:`refine`), then the decision (:func:`decide`) on its pose."""
+    reg = refine(reg, settings, cloud=cloud, depth=depth, K=K)
+    return reg, decide(reg, corr, settings, cloud=cloud, depth=depth, K=K)
+
+
 def _as_array(x: Any) -> np.ndarray:
     return np.asarray(_to_numpy(x), dtype=np.float64)
 
@@ -270,7 +299,7 @@ def infer(model: nn.Module, batch: Batch, settings: Any, *, seed: int | None = 0
     start = time.perf_counter()
     corr, rows, outputs, t_model = match(model, batch, settings, keys, post)
     reg = solve(corr, batch.K, settings, getattr(batch, "pixel_scale", 1.0), seed)
+    reg, decision = finish(reg, corr, settings, cloud=batch.points[0], depth=batch.depth, K=batch.K)
     reg.timings["model"] = t_model
     reg.timings["total"] = time.perf_counter() - start
-    decision = decide(reg, corr, settings, cloud=batch.points[0], depth=batch.depth, K=batch.K)
     return Inference(corr, rows, reg, decision, outputs)

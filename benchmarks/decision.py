@@ -5,7 +5,8 @@ score, and (with the image's depth) on the share of the cloud the pose puts on t
     python benchmarks/decision.py --choose NAME=EVAL ... --test NAME=EVAL ... --out benchmarks/results/decision/rule
 
 Each EVAL is an ``fsi2p eval --out`` folder (metrics.json + pairs/*.npz), run the way ``fsi2p register`` solves
-(``--pnp poselib``, each model's own threshold). One rule for every model is chosen on the ``--choose`` folders
+(``--pnp poselib --repeats 1 eval.depth_refinement=true``: PoseLib at each model's own threshold, the pose refined
+on the image's depth). One rule for every model is chosen on the ``--choose`` folders
 (validation splits, and pairs where the model cannot be right: another domain's frames, an unseen real office):
 the best pooled recall among the rules whose pooled precision reaches 95 % and that keep 95 % within each set where
 they accept 5 or more pairs. With depth the four thresholds apply; without depth, the three match thresholds and a

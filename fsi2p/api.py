@@ -87,7 +87,8 @@ class RegistrationResult:
     success: PnP found a pose. registered: the pose can be trusted (:func:`fsi2p.engine.inference.decide`: enough
     inliers, inlier ratio and match score, and with depth enough of the cloud on the measured depth); reason: why or
     why not, in words. match_score: the mean model score of the inlier matches. timings: seconds of
-    "preprocess", "model", "pnp", "total".
+    "preprocess", "model", "pnp", "total" (and "refine" when the pose was refined). pnp_transform: (4, 4) the PnP
+    pose when the depth refinement replaced it (``transform`` is then the refined pose), else None.
     image_size / model_image_size: (H, W) of the input image and of what the model saw. num_points: cloud points
     the model saw (after subsampling). warnings: the scale warnings raised for this input.
     """
@@ -107,6 +108,12 @@ class RegistrationResult:
     model_image_size: tuple[int, int]
     num_points: int = 0
     warnings: list[str] = field(default_factory=list)
+    pnp_transform: np.ndarray | None = None
+
+    @property
+    def refined(self) -> bool:
+        """The pose is the PnP pose refined on the image's depth (:func:`fsi2p.engine.inference.refine`)."""
+        return self.pnp_transform is not None
 
     @property
     def pixels(self) -> np.ndarray:
@@ -137,7 +144,8 @@ class RegistrationResult:
             "score": float(self.score), "match_score": float(self.match_score),
             "timings": {k: float(v) for k, v in self.timings.items()},
             "image_size": list(self.image_size), "model_image_size": list(self.model_image_size),
-            "num_points": int(self.num_points), "warnings": list(self.warnings),
+            "num_points": int(self.num_points), "warnings": list(self.warnings), "refined": self.refined,
+            "pnp_transform": None if self.pnp_transform is None else np.asarray(self.pnp_transform, float).tolist(),
         }
         if correspondences:
             out["correspondences"] = {
@@ -379,7 +387,7 @@ class Registrator:
         return batch, {"keep": keep, "input_size": (h, w), "model_size": size, "K_model": K_m, "warnings": warnings}
 
     def __call__(self, image: Any, cloud: Any, K: Any, depth: Any = None, *, pnp: str = "poselib",
-                 seed: int = 0, depth_scale: float | None = None) -> RegistrationResult:
+                 seed: int = 0, depth_scale: float | None = None, refine: bool = True) -> RegistrationResult:
         """Register one pair.
 
         image: (H, W, 3) uint8 RGB (or (H, W) grey, or RGBA), any size. cloud: (N, 3) metres, own frame (extra
@@ -387,6 +395,8 @@ class Registrator:
         metres, or in raw units with ``depth_scale`` (units per metre, e.g. 1000 for a uint16 millimetre map).
         pnp: "poselib" | "opencv" | "usac".
         seed: PnP RANSAC seed and the cloud subsampling seed; same inputs + seed give the same result.
+        refine: with ``depth``, refine the PnP pose by ICP of the cloud on the depth, kept when it puts no less of
+        the cloud on the measured depth (``eval.depth_refinement``; the PnP pose stays in ``pnp_transform``).
         """
         import dataclasses
 
@@ -399,13 +409,14 @@ class Registrator:
         start = time.perf_counter()
         batch, info = self.prepare(image, cloud, K, depth, seed=seed, depth_scale=depth_scale)
         t_pre = time.perf_counter() - start
-        settings = dataclasses.replace(self.cfg.eval, pnp_backend=pnp)
+        settings = dataclasses.replace(self.cfg.eval, pnp_backend=pnp, depth_refinement=bool(refine))
         with seeded(derive_seed(seed, 0xA91), self.device):  # a sampling model stays a function of the seed
             out = infer(self.model, batch, settings, seed=seed)
         corr, reg = out.corr, out.registration
         rows = np.where(out.rows >= 0, info["keep"][np.maximum(out.rows, 0)], -1)
         pixels = map_pixels_back(corr.pixels, info["model_size"], info["input_size"])
         timings = {"preprocess": t_pre, "model": reg.timings["model"], "pnp": float(reg.timings.get("pnp", math.nan)),
+                   **({"refine": reg.timings["refine"]} if "refine" in reg.timings else {}),
                    "total": time.perf_counter() - start}
         return RegistrationResult(
             transform=np.asarray(reg.transform, dtype=np.float64), inliers=np.asarray(reg.inliers, dtype=bool),
@@ -414,12 +425,13 @@ class Registrator:
             registered=out.decision.registered, reason=out.decision.reason,
             match_score=out.decision.match_score, timings=timings, point_indices=rows,
             image_size=info["input_size"], model_image_size=tuple(info["model_size"]), num_points=len(info["keep"]),
-            warnings=info["warnings"])
+            warnings=info["warnings"],
+            pnp_transform=None if reg.pnp_transform is None else np.asarray(reg.pnp_transform, dtype=np.float64))
 
     register = __call__
 
     def register_many(self, pairs: Iterable[Any], *, pnp: str = "poselib", seed: int = 0,
-                      progress: bool | None = None) -> list[RegistrationResult]:
+                      progress: bool | None = None, refine: bool = True) -> list[RegistrationResult]:
         """Register each pair with the loaded model. A pair is a :class:`fsi2p.records.Pair`, a dict with keys
         image, cloud, K (and depth), or a tuple (image, cloud, K[, depth]). Every pair uses ``seed``, so the results
         equal separate calls. progress: tqdm bar (None = when stderr is a terminal)."""
@@ -427,7 +439,7 @@ class Registrator:
 
         items = list(pairs)
         show = sys.stderr.isatty() if progress is None else progress
-        return [self(*_unpack(p), pnp=pnp, seed=seed)
+        return [self(*_unpack(p), pnp=pnp, seed=seed, refine=refine)
                 for p in tqdm(items, desc="register", unit="pair", disable=not show, leave=False)]
 
 

@@ -133,15 +133,17 @@ class Localizer:
         return cls(reg, frags, scene_intrinsics(dataset, frags))
 
     def __call__(self, image: Any, K: Any = None, depth: Any = None, *, name: str = "", pnp: str = "poselib",
-                 seed: int = 0, depth_scale: float | None = None) -> Localization:
-        """Register ``image`` (H, W, 3) against every fragment; K (3, 3) of the image (None: the scene's)."""
+                 seed: int = 0, depth_scale: float | None = None, refine: bool = True) -> Localization:
+        """Register ``image`` (H, W, 3) against every fragment; K (3, 3) of the image (None: the scene's); ``refine``
+        as :meth:`fsi2p.api.Registrator.__call__`."""
         K = self.K if K is None else K
         if K is None:
             raise FsI2PError("the scene has no single camera-intrinsics.txt; give the image's K")
         start = time.perf_counter()
         best, best_frag = None, None
         for frag in self.fragments:
-            res = self.registrator(image, frag.points(), K, depth, pnp=pnp, seed=seed, depth_scale=depth_scale)
+            res = self.registrator(image, frag.points(), K, depth, pnp=pnp, seed=seed, depth_scale=depth_scale,
+                                 refine=refine)
             if best is None or (res.registered, res.num_inliers) > (best.registered, best.num_inliers):
                 best, best_frag = res, frag
         assert best is not None and best_frag is not None

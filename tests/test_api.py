@@ -106,7 +106,7 @@ def test_result_fields_have_documented_shapes(reg, pair):
     np.testing.assert_array_equal(res.points, pair.cloud[res.point_indices].astype(np.float64))
     assert res.num_inliers == int(res.inliers.sum()) and res.num_inliers >= 4
     assert res.score == pytest.approx(res.num_inliers / m)
-    assert set(res.timings) == {"preprocess", "model", "pnp", "total"}
+    assert set(res.timings) == {"preprocess", "model", "pnp", "total"} and not res.refined
     assert all(v >= 0 for v in res.timings.values())
     assert res.timings["total"] >= res.timings["model"] + res.timings["pnp"]
     assert res.image_size == res.model_image_size == IMAGE_SIZE and res.num_points == len(pair.cloud)
@@ -223,6 +223,28 @@ def test_exact_correspondences_recover_the_pose(pair, scale):
                            pair.cloud.astype(float), np.ones(len(pair.cloud)))
     direct = solve_correspondences(corr, pair.K, pnp_backend="poselib", seed=0)
     assert relative_rotation_error(direct.transform[:3, :3], pair.transform[:3, :3]) < 1e-3
+
+
+def test_with_depth_a_near_miss_is_refined_onto_the_depth_and_the_pnp_pose_is_kept(pair):
+    """Matches exact under a pose 2 deg / 4 cm off the truth: PnP finds that near miss; with the image's depth the
+    register path moves it onto the depth (``refine=True``, the default) and keeps the PnP pose beside it."""
+    from fsi2p.geometry.metrics import registration_rmse
+    from fsi2p.geometry.se3 import make_transform, rodrigues
+
+    off = make_transform(rodrigues(np.array([0.3, 1.0, -0.2]), np.deg2rad(2.0)), np.array([0.04, -0.02, 0.0]))
+    near = off @ pair.transform
+    reg = Registrator(ExactProjection(near), toy_config(), "cpu")
+    kept = reg(pair.image, pair.cloud, pair.K, depth=pair.depth, pnp="opencv", refine=False)
+    res = reg(pair.image, pair.cloud, pair.K, depth=pair.depth, pnp="opencv")
+    blind = reg(pair.image, pair.cloud, pair.K, pnp="opencv")
+    for r in (kept, blind):
+        assert not r.refined and r.pnp_transform is None and "refine" not in r.timings
+        assert registration_rmse(r.transform, near, pair.cloud) < 1e-3
+    assert res.refined and "refine" in res.timings and res.to_dict()["refined"] is True
+    np.testing.assert_allclose(res.pnp_transform, kept.transform, atol=1e-9)
+    before = registration_rmse(kept.transform, pair.transform, pair.cloud)
+    after = registration_rmse(res.transform, pair.transform, pair.cloud)
+    assert before > 0.03 and after < before / 3, (before, after)
 
 
 # --------------------------------------------------------------------------------------------------------------------

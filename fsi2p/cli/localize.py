@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which of the scene's fragments to register against (default: train, the map the "
                              "model was adapted on)")
     parser.add_argument("--pnp", choices=PNP_BACKENDS, default="poselib", help="PnP-RANSAC backend")
+    parser.add_argument("--no-refine", dest="refine", action="store_false",
+                        help="keep the PnP pose: no refinement of it on --depth (by default, with --depth, the pose "
+                             "is refined by ICP of the cloud on the depth when that puts no less of it on the depth)")
     parser.add_argument("--out", default="out/localize", help="output folder (default out/localize)")
     parser.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty --out")
     parser.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
@@ -73,12 +76,13 @@ def run(args: argparse.Namespace) -> int:
         if dpath is not None:
             depth = check_depth(read_depth(dpath, depth_scale=args.depth_scale), image.shape[:2], name=str(dpath),
                                 scale_name="--depth-scale")
-        res = loc(image, K, depth, name=str(path), pnp=args.pnp, seed=seed)
+        res = loc(image, K, depth, name=str(path), pnp=args.pnp, seed=seed, refine=args.refine)
         rows.append(res.row())
         what = (f"localized against {res.fragment}" if res.registered else f"not localized ({res.reason})")
         print(f"{path}: {what}; {res.num_inliers} inliers, ratio {res.score:.3f}, {res.seconds:.2f} s "
               f"({res.candidates} fragments)")
-    payload = {"scene": str(args.scene), "fragments": args.fragments, "pnp": args.pnp, "seed": seed,
+    payload = {"scene": str(args.scene), "fragments": args.fragments, "pnp": args.pnp, "refine": args.refine,
+               "seed": seed,
                "images": rows}
     write_outputs(out, {"localize.json": json_text(payload).encode(), "localize.csv": _csv(rows).encode()})
     found = sum(r["registered"] for r in rows)

@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model.safetensors, checkpoint folder or run folder (default: the shipped real-desk "
                              "model, fsi2p/assets/tum-desk.safetensors)")
     parser.add_argument("--pnp", choices=PNP_BACKENDS, default="poselib", help="PnP-RANSAC backend")
+    parser.add_argument("--no-refine", dest="refine", action="store_false",
+                        help="keep the PnP pose: no refinement of it on --depth (by default, with --depth, the pose "
+                             "is refined by ICP of the cloud on the depth when that puts no less of it on the depth)")
     parser.add_argument("--gt-pose", default=None, help="4x4 cloud -> camera ground truth: also print RRE / RTE")
     parser.add_argument("--out", default="out/register", help="output folder (default out/register)")
     parser.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty --out")
@@ -69,11 +72,14 @@ def _report(result, reg: Registrator, T_gt) -> tuple[list[str], dict | None]:
     if result.registered:
         lines += ["pose (cloud -> camera, p_cam = R p + t):"]
         lines += ["  " + " ".join(f"{x: .6f}" for x in row) for row in result.transform]
+    if result.refined:
+        lines.append("refined on the depth (the PnP pose is in result.json, pnp_transform)")
     lines.append(f"inliers: {result.num_inliers} / {n} correspondences, inlier ratio {result.score:.3f}, "
                  f"mean inlier match score {result.match_score:.3f}")
     t = result.timings
+    refine = f"refine {t['refine']:.3f} s, " if "refine" in t else ""
     lines.append(f"timings: preprocess {t['preprocess']:.3f} s, model {t['model']:.3f} s, pnp {t['pnp']:.3f} s, "
-                 f"total {t['total']:.3f} s ({reg.device})")
+                 f"{refine}total {t['total']:.3f} s ({reg.device})")
     if T_gt is None or not result.success:
         return lines, None
     rre = M.relative_rotation_error(result.transform[:3, :3], T_gt[:3, :3])
@@ -94,12 +100,12 @@ def run(args: argparse.Namespace) -> int:
     image, K, cloud, depth, T_gt = _read_inputs(args)
 
     reg = Registrator.from_checkpoint(checkpoint, device=args.device)
-    result = reg(image, cloud, K, depth, pnp=args.pnp, seed=seed)
+    result = reg(image, cloud, K, depth, pnp=args.pnp, seed=seed, refine=args.refine)
     payload = result.to_dict()
     payload.update(inputs={"image": str(args.image), "cloud": str(args.cloud), "intrinsics": str(args.intrinsics),
                            "depth": args.depth, "depth_scale": args.depth_scale, "gt_pose": args.gt_pose},
                    K=K.tolist(), checkpoint=str(checkpoint), config=reg.cfg.name, device=str(reg.device),
-                   pnp=args.pnp, seed=seed)
+                   pnp=args.pnp, seed=seed, refine=args.refine)
     lines, gt = _report(result, reg, T_gt)
     if gt is not None:
         payload["gt"] = gt

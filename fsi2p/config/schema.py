@@ -290,15 +290,17 @@ class EvalConfig:
     # the registration decision (fsi2p.engine.inference.decide), chosen on validation splits for a precision of
     # >= 95 % (benchmarks/results/decision/, docs/results.md "When is a pose right?"): always these PnP inliers,
     # inlier ratio and mean inlier match score; with the image's depth, this share of the cloud on the measured depth
-    # (within inlier_radius: fsi2p.geometry.metrics.depth_agreement); without depth, this many inliers instead
-    min_inliers: int = 60
-    min_inlier_ratio: float = 0.3
+    # (within inlier_radius: fsi2p.geometry.metrics.depth_agreement); without depth, this many inliers instead.
+    # Chosen on the register path's poses: PoseLib, then refined on the depth (depth_refinement)
+    min_inliers: int = 100
+    min_inlier_ratio: float = 0.8
     min_match_score: float = 0.62
-    min_depth_agreement: float = 0.4
+    min_depth_agreement: float = 0.55
     min_inliers_without_depth: int = 2500
     # with the image's depth: refine the PnP pose by point-to-plane ICP of the cloud on the depth
     # (fsi2p.geometry.refine), kept when it puts no less of the cloud on the measured depth. Not the reference
-    # protocol (which scores the PnP pose), so off by default; the shipped models turn it on for register / localize
+    # protocol (which scores the PnP pose), so off for `fsi2p eval`; the register path (API, register, localize,
+    # demo) turns it on unless told not to (refine=False, --no-refine)
     depth_refinement: bool = False
 
 

@@ -148,10 +148,11 @@ eval:                       # sec. 5
   rmse_threshold: 0.1
   # the registration decision, chosen on validation (docs/results.md): always PnP inliers, inlier ratio and inlier
   # match score; with the image's depth, the share of the cloud on the measured depth; without, many more inliers
-  min_inliers: 60
-  min_inlier_ratio: 0.3
+  min_inliers: 100
+  min_inlier_ratio: 0.8
   min_match_score: 0.62
-  min_depth_agreement: 0.4
+  min_depth_agreement: 0.55
   min_inliers_without_depth: 2500
-  # with the image's depth, refine the PnP pose by ICP on it (not the reference protocol; docs/results.md)
+  # with the image's depth, refine the PnP pose by ICP on it (not the reference protocol; the register path turns
+  # it on: docs/results.md)
   depth_refinement: false

@@ -41,6 +41,8 @@ def run_row(run: Path, eval_name: str, steps: int | None = None) -> dict[str, An
                 cfg_name = line.split(":", 1)[1].strip()
     summary = json.loads((run / eval_name / "metrics.json").read_text())["summary"]
     mean = summary["mean"]
+    # with --repeats N, RR is the mean over the N RANSAC seeds (mean["rr"] is the first seed's)
+    repeats = (summary.get("repeats") or {}).get("mean") or {}
     last_val = val[-1] if val else {}
     return {
         "run": run.name, "config": cfg_name, "steps": int(train[-1]["step"]) if train else 0,
@@ -48,7 +50,7 @@ def run_row(run: Path, eval_name: str, steps: int | None = None) -> dict[str, An
         "val_matching_loss": _float(last_val.get("coarse_loss")) + _float(last_val.get("fine_loss")),
         "val_coarse_loss": _float(last_val.get("coarse_loss")),
         "val_fine_loss": _float(last_val.get("fine_loss")), "val_fine_recall": _float(last_val.get("fine_recall")),
-        "test_ir": mean["ir"], "test_fmr": mean["fmr"], "test_rr": mean["rr"],
+        "test_ir": mean["ir"], "test_fmr": mean["fmr"], "test_rr": repeats.get("rr_mean", mean["rr"]),
         "test_rre": mean.get("rre_mean"), "test_rte": mean.get("rte_mean"),
         "test_pir": (summary.get("coarse_pir") or {}).get("mean"),
         "test_pairs": mean["num_pairs"], "test_corr_per_pair": mean["num_corr"],

@@ -121,3 +121,15 @@ def test_paired_differences_take_the_same_seeds_and_give_a_t_interval(tmp_path: 
     assert "inconclusive at this scale" in report.verdict(flat, "claim")
     worse = {"mean": -0.05, "lo": -0.08, "hi": -0.02, "n": 3}
     assert "not supported, the opposite holds" in report.verdict(worse, "claim")
+
+
+def test_rr_is_the_mean_over_the_ransac_seeds_when_the_eval_repeated(tmp_path: Path) -> None:
+    """``fsi2p eval --repeats 5``: the table's RR is the mean of the five seeds' RR, not the first seed's."""
+    runs_table = load_benchmark("runs_table")
+    run = make_run(tmp_path, "a", "ablation-m1", 0, 0.40, 1.0)
+    file = run / "eval" / "metrics.json"
+    payload = json.loads(file.read_text())
+    payload["summary"]["repeats"] = {"mean": {"rr_values": [0.40, 0.50, 0.60], "rr_mean": 0.50}}
+    file.write_text(json.dumps(payload))
+    assert runs_table.run_row(run, "eval")["test_rr"] == pytest.approx(0.50)
+    assert runs_table.run_row(make_run(tmp_path, "b", "ablation-m1", 1, 0.40, 1.0), "eval")["test_rr"] == 0.40

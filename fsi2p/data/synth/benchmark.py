@@ -60,7 +60,7 @@ import numpy as np
 
 from fsi2p.data.io import write_depth, write_image
 from fsi2p.data.synth.render import render_frame
-from fsi2p.data.synth.scene import Scene, make_scene
+from fsi2p.data.synth.scene import ROOM_STYLES, Scene, make_scene
 from fsi2p.data.synth.trajectory import make_focus, make_trajectory
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import intrinsics, scale_intrinsics
@@ -116,7 +116,28 @@ SEEN_ROOMS = {
     "val_sequences": [4],
     "test_sequences": [5],
 }
-PRESETS = ("benchmark", "seen-rooms")
+# Hard single rooms, for adapting to one's own scene: each room is its own protocol, one hand-held walk cut in
+# three consecutive parts: the first 55 % to adapt on, the next 15 % to validate on (a contiguous block of the
+# adaptation frames), the last 30 % to test. Large plain rooms seen from 3-4 m with the Kinect's disparity steps
+# (fsi2p.data.synth.scene.HARD).
+HARD_ROOM = {
+    "name": "hard-room",
+    "synth_version": SYNTH_VERSION,
+    "format": "7scenes",
+    "seed": 20261225,
+    "scenes": 3,
+    "sequences": 3,
+    "cut_frames": [330, 90, 180],
+    "height": 240,
+    "width": 320,
+    "noise": True,
+    "preset_version": 1,
+    "style": "hard",
+    "train_sequences": [1],
+    "val_sequences": [2],
+    "test_sequences": [3],
+}
+PRESETS = ("benchmark", "seen-rooms", "hard-room")
 TRAJECTORIES = ("walk", "focus")
 
 
@@ -124,7 +145,7 @@ def preset_spec(name: str) -> dict[str, Any]:
     """The fixed description of preset ``name`` (looked up at call time)."""
     if name not in PRESETS:
         raise FsI2PError(f"unknown --preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return BENCHMARK if name == "benchmark" else SEEN_ROOMS
+    return {"benchmark": BENCHMARK, "seen-rooms": SEEN_ROOMS, "hard-room": HARD_ROOM}[name]
 
 # ----------------------------------------------------------------------------------------------------------------
 # poses and files
@@ -289,17 +310,20 @@ def _description(fmt: str, seed: int, scenes: int, frames: int, n_sequences: int
     return desc
 
 
-def room_scene(seed: int, index: int, name: str) -> Scene:
+def room_scene(seed: int, index: int, name: str, style: str = "standard") -> Scene:
     """Room ``index`` of a dataset rendered with ``seed``, exactly as :func:`generate` builds it (rooms are seeded by
     index, so any room can be rebuilt alone)."""
-    return make_scene([seed, 1, index], name)
+    if style not in ROOM_STYLES:
+        raise FsI2PError(f"unknown room style {style!r}; choose one of {', '.join(ROOM_STYLES)}")
+    return make_scene([seed, 1, index], name, ROOM_STYLES[style])
 
 
 def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, frames: int = 100, seed: int = 0,
              height: int = 480, width: int = 640, sequences: int = 2, noise: bool = True, progress: bool = True,
              workers: int = 1, splits: dict[str, list[int]] | None = None, preset: str | None = None,
              sequence_splits: dict[str, list[int]] | None = None, first_sequence: int = 1,
-             trajectories: str = "walk", extra_train_sequences: int = 0, extra_train_rooms: int = 0) -> dict:
+             trajectories: str = "walk", extra_train_sequences: int = 0, extra_train_rooms: int = 0,
+             style: str = "standard", cut_frames: list[int] | None = None) -> dict:
     """Render ``scenes`` rooms into ``out`` in the ``fmt`` layout; returns the description written to synth.json.
 
     ``frames`` is per scene: in 7scenes it is split over ``sequences`` sequences (seq-01 …); in rgbdv2 each scene is
@@ -313,17 +337,25 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
     ``trajectories``: "walk" (free walks through the whole room) or "focus" (all sequences of a room in one viewing
     region, looking at one part of it; :func:`~fsi2p.data.synth.trajectory.make_focus`).
     ``extra_train_sequences`` and ``extra_train_rooms`` are only recorded in synth.json (see
-    :func:`generate_benchmark`).
+    :func:`generate_benchmark`). ``style``: the rooms' :data:`~fsi2p.data.synth.scene.ROOM_STYLES` entry.
+    ``cut_frames`` (7scenes only): one camera walk per room of ``sum(cut_frames)`` frames, cut into consecutive
+    sequences of these lengths (held-out parts of one recording instead of separate recordings).
     Output appears atomically: everything is written to a hidden folder beside ``out`` and renamed at the end.
     """
     _check_generate_arguments(fmt, scenes, frames, seed, height, width, sequences, workers, first_sequence, splits,
                               sequence_splits)
     if trajectories not in TRAJECTORIES:
         raise FsI2PError(f"--trajectories must be one of {', '.join(TRAJECTORIES)}, got {trajectories!r}")
+    if cut_frames is not None and (fmt != "7scenes" or len(cut_frames) != sequences or sum(cut_frames) != frames
+                                   or min(cut_frames) < 1):
+        raise FsI2PError(f"cut_frames {cut_frames}: needs the 7scenes layout, one positive count per sequence "
+                         f"({sequences}) summing to the frames ({frames})")
+    if style not in ROOM_STYLES:
+        raise FsI2PError(f"unknown room style {style!r}; choose one of {', '.join(ROOM_STYLES)}")
     out = Path(out)
     _check_out(out)
     K = scene_intrinsics(fmt, height, width)
-    seq_frames = _split_frames(frames, sequences) if fmt == "7scenes" else [frames]
+    seq_frames = list(cut_frames) if cut_frames else _split_frames(frames, sequences) if fmt == "7scenes" else [frames]
     split_of = None if splits is None else {int(i): k for k in SPLIT_NAMES for i in splits.get(k, [])}
 
     # scenes, trajectories and the job list (cheap; rendering is the expensive part)
@@ -335,7 +367,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
         writer = (_SevenScenesWriter if fmt == "7scenes" else _RgbdV2Writer)(tmp, K)
         for si in range(scenes):
             scene, scene_jobs, scene_desc = _plan_scene(writer, seed, si, seq_frames, first_sequence, trajectories,
-                                                        split_of, sequence_splits)
+                                                        split_of, sequence_splits, style, cut_frames is not None)
             scene_objs.append(scene)
             jobs.extend(scene_jobs)
             desc_scenes.append(scene_desc)
@@ -346,7 +378,8 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
         extras = {"trajectories": trajectories if trajectories != "walk" else None,
                   "preset_version": preset_spec(preset).get("preset_version") if preset is not None else None,
                   "extra_train_sequences": int(extra_train_sequences) or None,
-                  "extra_train_rooms": int(extra_train_rooms) or None}
+                  "extra_train_rooms": int(extra_train_rooms) or None,
+                  "style": style if style != "standard" else None, "cut_frames": cut_frames}
         desc.update({k: v for k, v in extras.items() if v is not None})
 
         state = {"scenes": scene_objs, "K": K, "height": height, "width": width, "noise": noise, "seed": int(seed)}
@@ -367,16 +400,22 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
 
 
 def _plan_scene(writer: Any, seed: int, si: int, seq_frames: list[int], first_sequence: int, trajectories: str,
-                split_of: dict[int, str] | None, sequence_splits: dict[str, list[int]] | None
-                ) -> tuple[Scene, list[_Job], dict[str, Any]]:
+                split_of: dict[int, str] | None, sequence_splits: dict[str, list[int]] | None,
+                style: str = "standard", cut: bool = False) -> tuple[Scene, list[_Job], dict[str, Any]]:
     """Room ``si``: its scene, the render jobs of its sequences (camera paths drawn here) and its synth.json entry;
-    its split files are written through ``writer``."""
+    its split files are written through ``writer``. ``cut``: one walk, cut into the sequences."""
     name = writer.scene_name(si)
-    scene = room_scene(seed, si, name)
+    scene = room_scene(seed, si, name, style)
     focus = make_focus(scene, [seed, 4, si]) if trajectories == "focus" else None
     jobs, seq_desc = [], []
+    walk = make_trajectory(scene, sum(seq_frames), [seed, 2, si, 0], focus=focus) if cut else None
+    starts = np.cumsum([0] + list(seq_frames))
     for qi, nf in enumerate(seq_frames, start=first_sequence - 1):
-        poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi], focus=focus)
+        if walk is not None:
+            part = slice(int(starts[qi - first_sequence + 1]), int(starts[qi - first_sequence + 2]))
+            poses, exposure = walk[0][part], walk[1][part]
+        else:
+            poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi], focus=focus)
         label, seq_jobs = writer.sequence(name, si, qi, poses, exposure)
         jobs.extend(seq_jobs)
         seq_desc.append({"sequence": label, "frames": nf})
@@ -424,7 +463,8 @@ def _render_all(jobs: list[_Job], state: dict[str, Any], workers: int, progress:
 def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: int = 1,
                        preset: str = "benchmark", extra_train_sequences: int = 0, extra_train_rooms: int = 0) -> dict:
     """A fixed, versioned benchmark of :data:`PRESETS`: ``benchmark`` (:data:`BENCHMARK`, disjoint train/val/test
-    rooms, RGB-D V2-like) or ``seen-rooms`` (:data:`SEEN_ROOMS`, held-out sequences of the training rooms).
+    rooms, RGB-D V2-like), ``seen-rooms`` (:data:`SEEN_ROOMS`, held-out sequences of the training rooms) or
+    ``hard-room`` (:data:`HARD_ROOM`, single large plain rooms, the last part of one walk held out).
 
     ``extra_train_sequences`` (seen-rooms only): render that many more training sequences per room, numbered after
     the preset's own (6, 7, …) and listed in TrainSplit.txt. Sequences are seeded by number, so the preset's
@@ -450,12 +490,17 @@ def generate_benchmark(out: str | os.PathLike, progress: bool = True, workers: i
         if extra_train_rooms:
             raise FsI2PError(f"--extra-train-rooms needs --preset benchmark (the {preset} preset's test sequences "
                              "are of its training rooms)")
+        if extra_train_sequences and "cut_frames" in p:
+            raise FsI2PError(f"--extra-train-sequences needs --preset seen-rooms (the {preset} preset cuts one "
+                             "walk per room)")
         extra = list(range(n_seq + 1, n_seq + 1 + extra_train_sequences))
         split_args = {"sequence_splits": {"train": p["train_sequences"] + extra, "val": p["val_sequences"],
                                           "test": p["test_sequences"]}}
         n_seq += extra_train_sequences
-    return generate(out, fmt=p["format"], scenes=n_rooms, frames=p["frames_per_sequence"] * n_seq,
+    frames = sum(p["cut_frames"]) if "cut_frames" in p else p["frames_per_sequence"] * n_seq
+    return generate(out, fmt=p["format"], scenes=n_rooms, frames=frames,
                     seed=p["seed"], height=p["height"], width=p["width"], sequences=n_seq,
                     noise=p["noise"], progress=progress, workers=workers, preset=p["name"],
                     trajectories=p.get("trajectories", "walk"), extra_train_sequences=extra_train_sequences,
-                    extra_train_rooms=extra_train_rooms, **split_args)
+                    extra_train_rooms=extra_train_rooms, style=p.get("style", "standard"),
+                    cut_frames=p.get("cut_frames"), **split_args)

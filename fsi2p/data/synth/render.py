@@ -21,6 +21,10 @@ from fsi2p.data.synth.scene import Scene
 MIN_RANGE = 0.35  # metres; nearer surfaces give no depth (Kinect-like)
 GRAZING_COS = (0.08, 0.2)  # |n·ray| below the first always drops, above the second never
 DARK_LUMA = (0.03, 0.07)  # albedo luminance below the first drops with p=0.9, above the second never
+# Kinect v1 disparity: focal length (px, at 640x480) x projector baseline (m), and its sub-pixel step (px); depth
+# z = FB / d comes in steps of z^2 * step / FB (3.5 cm at 3.5 m), whatever the rendered size
+KINECT_FB_PX_M = 585.0 * 0.075
+DISPARITY_STEP_PX = 1.0 / 8.0
 COLOR_NOISE = 2.0 / 255.0
 BLUR_SIGMA = 0.5  # pixels; a little optics, and it hides texture aliasing
 AUTO_EXPOSURE_TARGET = 0.45  # mean image value the camera's auto exposure aims for, before the per-frame change
@@ -330,15 +334,27 @@ def depth_sigma(z: np.ndarray) -> np.ndarray:
     return 0.0012 + 0.0019 * (z - 0.4) ** 2
 
 
+def disparity_steps(z: np.ndarray) -> np.ndarray:
+    """Depth (metres, 0 = none) rounded to the Kinect's disparity steps (:data:`DISPARITY_STEP_PX`)."""
+    z = np.asarray(z, np.float32)
+    d = np.divide(KINECT_FB_PX_M, z, out=np.zeros_like(z), where=z > 0)
+    d = np.round(d / DISPARITY_STEP_PX) * DISPARITY_STEP_PX
+    return np.divide(KINECT_FB_PX_M, d, out=np.zeros_like(z), where=d > 0).astype(np.float32)
+
+
 def sensor_depth(z: np.ndarray, cos: np.ndarray, luma: np.ndarray, max_range: float,
-                 rng: np.random.Generator, surface: np.ndarray | None = None) -> np.ndarray:
-    """(H, W) exact depth -> sensor depth: noise, grazing/dark/edge holes, dropout blobs, range limits.
+                 rng: np.random.Generator, surface: np.ndarray | None = None,
+                 quantize: bool = False) -> np.ndarray:
+    """(H, W) exact depth -> sensor depth: noise, grazing/dark/edge holes, dropout blobs, range limits, and with
+    ``quantize`` the disparity steps of :func:`disparity_steps` (after the noise, as a sensor measures).
 
     ``cos`` = |n·ray|, ``luma`` the albedo luminance, ``surface`` the surface ids (edge holes only appear where the
     surface changes with a depth jump: occlusion boundaries, not slanted planes).
     """
     h, w = z.shape
     out = z + rng.standard_normal(z.shape).astype(np.float32) * depth_sigma(z).astype(np.float32)
+    if quantize:
+        out = disparity_steps(out)
     u = rng.random((4, h, w), dtype=np.float32)
     drop = u[0] < np.clip((GRAZING_COS[1] - cos) / (GRAZING_COS[1] - GRAZING_COS[0]), 0.0, 1.0)
     drop |= u[1] < 0.9 * np.clip((DARK_LUMA[1] - luma) / (DARK_LUMA[1] - DARK_LUMA[0]), 0.0, 1.0)
@@ -395,7 +411,7 @@ def render_frame(scene: Scene, pose: np.ndarray, K: np.ndarray, height: int, wid
     if noise:
         rng = rng if rng is not None else np.random.default_rng(0)
         depth = sensor_depth(z, hits.cos.reshape(height, width), luma, scene.max_range, rng,
-                             hits.surface.reshape(height, width))
+                             hits.surface.reshape(height, width), quantize=scene.style.disparity_steps)
         color = sensor_color(radiance.reshape(height, width, 3), exposure, rng)
     else:
         depth = z.copy()

@@ -75,6 +75,7 @@ class Scene:
     ambient: float
     max_range: float
     light_r0: float = 2.5
+    style: "RoomStyle" = field(default_factory=lambda: STANDARD)
     _arrays: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -186,6 +187,39 @@ class _Builder:
         return self.plain(dark=bool(self.rng.uniform() < p_dark))
 
 
+@dataclass(frozen=True)
+class RoomStyle:
+    """What a generated room is made of: size ranges (m), furniture counts (numpy ``integers`` bounds, high
+    exclusive), material odds (repetitive, distinctive, dark-plain) of cabinets and crates, the sensor's range, the
+    camera-to-surface distances a trajectory aims at, and whether depth is quantised in disparity."""
+
+    size_x: tuple[float, float] = (3.0, 6.0)
+    size_y: tuple[float, float] = (3.0, 6.0)
+    size_z: tuple[float, float] = (2.5, 3.2)
+    plain_walls: bool = False
+    cabinets: tuple[int, int] = (2, 5)
+    tables: tuple[int, int] = (1, 3)
+    crates: tuple[int, int] = (1, 4)
+    posters: tuple[int, int] = (2, 6)
+    cabinet_surface: tuple[float, float, float] = (0.4, 0.3, 0.4)
+    crate_surface: tuple[float, float, float] = (0.45, 0.35, 0.3)
+    max_range: tuple[float, float] = (6.0, 8.0)
+    view_m: tuple[float, float] = (0.8, 3.2)  # distances a camera may aim at
+    prefer_m: tuple[float, float] = (1.3, 3.0)  # ... and prefers
+    disparity_steps: bool = False  # Kinect v1: depth from disparity in 1/8-px steps, so Δz grows as z²
+
+
+# The rooms of every preset before the hard room (their output is byte-identical to it).
+STANDARD = RoomStyle()
+# Large rooms seen from 3–4 m: plain walls over a tiled floor, cabinets half of them plain, few posters, a Kinect's
+# range and its disparity steps (2–4 cm at 3–4 m).
+HARD = RoomStyle(size_x=(5.5, 7.0), size_y=(4.5, 6.0), size_z=(2.6, 3.0), plain_walls=True, cabinets=(5, 9),
+                 tables=(0, 2), crates=(0, 2), posters=(0, 2), cabinet_surface=(0.3, 0.2, 0.3),
+                 crate_surface=(0.2, 0.1, 0.3), max_range=(5.0, 5.5), view_m=(3.0, 4.0), prefer_m=(3.0, 4.0),
+                 disparity_steps=True)
+ROOM_STYLES = {"standard": STANDARD, "hard": HARD}
+
+
 def _overlaps(fp: tuple[float, float, float, float], others: list[tuple[float, float, float, float]]) -> bool:
     return any(fp[0] < o[2] and o[0] < fp[2] and fp[1] < o[3] and o[1] < fp[3] for o in others)
 
@@ -239,8 +273,9 @@ def try_place(propose: Callable[[], bool], tries: int = 20) -> bool:
 class _Room:
     """A room being furnished: its size, the builder's materials, the boxes placed and their footprints."""
 
-    def __init__(self, rng: np.random.Generator, size: np.ndarray, builder: _Builder) -> None:
-        self.rng, self.size, self.b = rng, size, builder
+    def __init__(self, rng: np.random.Generator, size: np.ndarray, builder: _Builder,
+                 style: RoomStyle = STANDARD) -> None:
+        self.rng, self.size, self.b, self.style = rng, size, builder, style
         self.boxes: list[Box] = []
         self.footprints: list[tuple[float, float, float, float]] = []
 
@@ -266,7 +301,7 @@ class _Room:
         box = Box(*_against_wall(wall, size, along, width, depth, height), 0.0, (0,) * 6, "cabinet")
         if not self.free_footprint(box):
             return False
-        mats = [b.surface(0.4, 0.3, 0.4)] * 6
+        mats = [b.surface(*self.style.cabinet_surface)] * 6
         if rng.uniform() < 0.5:  # a different top
             mats[4] = b.surface(0.3, 0.3)
         self.place(box, mats)
@@ -309,7 +344,7 @@ class _Room:
         box = Box(c, sz / 2, float(rng.uniform(0, np.pi)), (0,) * 6, "crate")
         if not self.free_footprint(box):
             return False
-        self.place(box, [self.b.surface(0.45, 0.35, 0.3)] * 6)
+        self.place(box, [self.b.surface(*self.style.crate_surface)] * 6)
         return True
 
     def wall_slot(self, wall: int, width: float, height: float, z0: float, thick: float, kind: str) -> Box | None:
@@ -348,8 +383,11 @@ class _Room:
         return True
 
 
-def _room_materials(rng: np.random.Generator, b: _Builder) -> tuple[int, ...]:
-    """Materials of walls 0..3 (x=0, x=Lx, y=0, y=Ly), floor 4 and ceiling 5."""
+def _room_materials(rng: np.random.Generator, b: _Builder, plain: bool = False) -> tuple[int, ...]:
+    """Materials of walls 0..3 (x=0, x=Lx, y=0, y=Ly), floor 4 and ceiling 5; ``plain``: plain walls."""
+    if plain:  # plain walls and ceiling over a tiled floor
+        walls = tuple(b.plain() for _ in range(4))
+        return (*walls, b.repetitive(), b.plain(light=True))
     floor = b.repetitive() if rng.uniform() < 0.6 else b.distinctive("wood")
     ceiling = b.plain(light=True)
     wall_kinds = ["rep", "plain", "plain", "dist"]
@@ -361,23 +399,24 @@ def _room_materials(rng: np.random.Generator, b: _Builder) -> tuple[int, ...]:
     return (walls[0], walls[1], walls[2], walls[3], floor, ceiling)
 
 
-def make_scene(seed: int | Sequence[int], name: str = "synth") -> Scene:
-    """A random room with furniture, textures and lights, fully determined by ``seed``.
+def make_scene(seed: int | Sequence[int], name: str = "synth", style: RoomStyle = STANDARD) -> Scene:
+    """A random room with furniture, textures and lights, fully determined by ``seed`` and ``style``.
 
     Furniture: 2–4 cabinets/shelves against the walls, 1–2 tables (top, four legs, 0–3 objects of 8–35 cm on top),
     1–3 free-standing crates (20–90 cm, any yaw), a door and 2–5 posters on the walls. Materials are drawn only for
-    placed items, so every texture in the scene is used. Each item gets up to 20 placement tries.
+    placed items, so every texture in the scene is used. Each item gets up to 20 placement tries. Those are the
+    :data:`STANDARD` style's numbers; :data:`HARD` rooms are larger and plainer (see :class:`RoomStyle`).
     """
     rng = np.random.default_rng(seed)
-    size = np.array([rng.uniform(3.0, 6.0), rng.uniform(3.0, 6.0), rng.uniform(2.5, 3.2)])
+    size = np.array([rng.uniform(*style.size_x), rng.uniform(*style.size_y), rng.uniform(*style.size_z)])
     b = _Builder(rng)
-    room_materials = _room_materials(rng, b)
-    room = _Room(rng, size, b)
-    for kind, count in ((room.cabinet, (2, 5)), (room.table, (1, 3)), (room.crate, (1, 4))):
+    room_materials = _room_materials(rng, b, style.plain_walls)
+    room = _Room(rng, size, b, style)
+    for kind, count in ((room.cabinet, style.cabinets), (room.table, style.tables), (room.crate, style.crates)):
         for _ in range(int(rng.integers(*count))):
             try_place(kind)
     try_place(room.door)
-    for _ in range(int(rng.integers(2, 6))):
+    for _ in range(int(rng.integers(*style.posters))):
         try_place(room.poster)
 
     n_lights = int(rng.integers(1, 3))
@@ -387,4 +426,5 @@ def make_scene(seed: int | Sequence[int], name: str = "synth") -> Scene:
     light_rgb = tint * rng.uniform(0.9, 1.3) / n_lights ** 0.5
     return Scene(name=name, size=size, boxes=room.boxes, textures=b.textures, materials=b.materials,
                  room_materials=room_materials, light_pos=light_pos, light_rgb=light_rgb.astype(np.float32),
-                 ambient=float(rng.uniform(0.3, 0.45)), max_range=float(rng.uniform(6.0, 8.0)))
+                 ambient=float(rng.uniform(0.3, 0.45)), max_range=float(rng.uniform(*style.max_range)),
+                 style=style)

@@ -37,10 +37,8 @@ room is ever seen in training:
     test   synth_06, synth_07    TestSplit.txt  = sequence1, sequence2; TrainSplit.txt, ValSplit.txt empty
 
 ``benchmark.json`` (= ``synth.json``) lists the same under "splits". Output is byte-identical for the same arguments
-with the same numpy/OpenCV versions, whatever ``--workers``. Version 1 had only rooms 0-7 (five training rooms);
-its validation loss rose after three epochs while the training loss fell, so version 2 added twelve training rooms
-(20 rooms). On version 2 the training fine recall kept rising (0.08 at 4.4 k steps, 0.25 at 10.7 k) while the
-validation one stalled at 0.065, so version 3 adds forty more (57 training rooms); validation and test are unchanged.
+with the same numpy/OpenCV versions, whatever ``--workers``. Versions 1 and 2 had 5 and 17 training rooms (the
+validation and test rooms unchanged since; docs/data.md).
 """
 
 from __future__ import annotations

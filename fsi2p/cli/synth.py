@@ -25,9 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "viewing region, looking at one part of it)")
     parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
     parser.add_argument("--preset", default=None,
-                        help="a fixed synthetic benchmark (fixes all else): 'benchmark' (unseen test rooms) or "
-                             "'seen-rooms' (held-out sequences of the training rooms, the 7-Scenes protocol) or 'hard-room' "
-                             "(three large plain rooms seen from 3-4 m, each the last 30 %% of one walk held out)")
+                        help="a fixed synthetic benchmark (fixes all else): 'benchmark' (unseen test rooms), "
+                             "'seen-rooms' (held-out sequences of the training rooms, the 7-Scenes protocol) or "
+                             "'hard-room' (three large plain rooms seen from 3-4 m, each the last 30 %% of one walk "
+                             "held out)")
     parser.add_argument("--extra-train-sequences", type=int, default=0,
                         help="with --preset seen-rooms: that many more training sequences per room (numbered 6, 7, "
                              "...); the preset's validation and test sequences stay byte-identical (default 0)")

@@ -58,7 +58,7 @@ import numpy as np
 
 from fsi2p.data.io import write_depth, write_image
 from fsi2p.data.synth.render import render_frame
-from fsi2p.data.synth.scene import ROOM_STYLES, Scene, make_scene
+from fsi2p.data.synth.scene import Scene, make_scene, room_style
 from fsi2p.data.synth.trajectory import make_focus, make_trajectory
 from fsi2p.errors import FsI2PError
 from fsi2p.geometry.camera import intrinsics, scale_intrinsics
@@ -311,9 +311,7 @@ def _description(fmt: str, seed: int, scenes: int, frames: int, n_sequences: int
 def room_scene(seed: int, index: int, name: str, style: str = "standard") -> Scene:
     """Room ``index`` of a dataset rendered with ``seed``, exactly as :func:`generate` builds it (rooms are seeded by
     index, so any room can be rebuilt alone)."""
-    if style not in ROOM_STYLES:
-        raise FsI2PError(f"unknown room style {style!r}; choose one of {', '.join(ROOM_STYLES)}")
-    return make_scene([seed, 1, index], name, ROOM_STYLES[style])
+    return make_scene([seed, 1, index], name, room_style(style))
 
 
 def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, frames: int = 100, seed: int = 0,
@@ -348,8 +346,7 @@ def generate(out: str | os.PathLike, fmt: str = "7scenes", scenes: int = 2, fram
                                    or min(cut_frames) < 1):
         raise FsI2PError(f"cut_frames {cut_frames}: needs the 7scenes layout, one positive count per sequence "
                          f"({sequences}) summing to the frames ({frames})")
-    if style not in ROOM_STYLES:
-        raise FsI2PError(f"unknown room style {style!r}; choose one of {', '.join(ROOM_STYLES)}")
+    room_style(style)  # an unknown name fails here, before anything is written
     out = Path(out)
     _check_out(out)
     K = scene_intrinsics(fmt, height, width)
@@ -408,9 +405,10 @@ def _plan_scene(writer: Any, seed: int, si: int, seq_frames: list[int], first_se
     jobs, seq_desc = [], []
     walk = make_trajectory(scene, sum(seq_frames), [seed, 2, si, 0], focus=focus) if cut else None
     starts = np.cumsum([0] + list(seq_frames))
-    for qi, nf in enumerate(seq_frames, start=first_sequence - 1):
+    for k, nf in enumerate(seq_frames):
+        qi = k + first_sequence - 1
         if walk is not None:
-            part = slice(int(starts[qi - first_sequence + 1]), int(starts[qi - first_sequence + 2]))
+            part = slice(int(starts[k]), int(starts[k + 1]))
             poses, exposure = walk[0][part], walk[1][part]
         else:
             poses, exposure = make_trajectory(scene, nf, [seed, 2, si, qi], focus=focus)

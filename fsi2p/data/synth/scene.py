@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from fsi2p.data.synth import textures as tx
+from fsi2p.errors import FsI2PError
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -218,6 +219,13 @@ HARD = RoomStyle(size_x=(5.5, 7.0), size_y=(4.5, 6.0), size_z=(2.6, 3.0), plain_
                  crate_surface=(0.2, 0.1, 0.3), max_range=(5.0, 5.5), view_m=(3.0, 4.0), prefer_m=(3.0, 4.0),
                  disparity_steps=True)
 ROOM_STYLES = {"standard": STANDARD, "hard": HARD}
+
+
+def room_style(name: str) -> RoomStyle:
+    """The :data:`ROOM_STYLES` entry ``name`` (an unknown name is a one-line error)."""
+    if name not in ROOM_STYLES:
+        raise FsI2PError(f"unknown room style {name!r}; choose one of {', '.join(ROOM_STYLES)}")
+    return ROOM_STYLES[name]
 
 
 def _overlaps(fp: tuple[float, float, float, float], others: list[tuple[float, float, float, float]]) -> bool:

@@ -135,7 +135,8 @@ def _pick_target(scene: Scene, origin: np.ndarray, prev: tuple[float, float] | N
         ok = (hits.t > 0.5) & (hits.t < 5.0)
         if not ok.any():
             return None
-    # prefer 1.3–3 m (the paper's median depths are 1.2–2.3 m) and furniture over bare room faces
+    # prefer the style's prefer_m (standard 1.3–3 m: the paper's median depths are 1.2–2.3 m) and furniture over
+    # bare room faces
     good = ok & (hits.t > prefer[0]) & (hits.t < prefer[1])
     pool = np.flatnonzero(good) if good.any() else np.flatnonzero(ok)
     objs = pool[hits.obj[pool] > 0]
@@ -177,8 +178,8 @@ def make_trajectory(scene: Scene, n_frames: int, seed: int | Sequence[int], fram
     """Smooth hand-held camera path: (n_frames, 4, 4) camera-to-world poses and (n_frames,) exposure factors.
 
     Waypoints STEP_M (0.2–0.5 m) apart in free space at 0.9–1.9 m height, each looking at a surface 0.8–3.2 m away
-    (preferably 1.3–3 m; the room style's ``view_m`` / ``prefer_m``) and turning by N(0, TURN_SD) in yaw (at most MAX_TURN) and N(0, PITCH_SD) in pitch from the
-    previous one; positions, targets and roll are Catmull-Rom interpolated over ``frames_per_waypoint`` frames
+    (preferably 1.3–3 m; the room style's ``view_m`` / ``prefer_m``) and turning by N(0, TURN_SD) in yaw (at most
+    MAX_TURN) and N(0, PITCH_SD) in pitch from the previous one; positions, targets and roll are Catmull-Rom interpolated over ``frames_per_waypoint`` frames
     (≈1.5–2 cm and ≈0.5–0.9° per frame on average), plus a few-millimetre hand shake. With ``focus`` the waypoints
     stay inside its region and each looks at a surface near its target (see :func:`make_focus`).
     """
